@@ -1,0 +1,226 @@
+"""The ``twin`` command line. Bad input ends in one line on stderr and a non-zero exit."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+from typing import Callable
+
+from . import __version__
+from .errors import InputError
+from .runner import StageError
+
+EVALS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None]]] = {}
+"""Evaluations: name -> (one-line help, function adding its arguments and ``func``)."""
+
+
+def _stage_registry():
+    from twin.stages import STAGES
+
+    return STAGES
+
+
+def _stages_epilog() -> str:
+    stages = _stage_registry()
+    if not stages:
+        return "stages: none installed yet (frames then carry camera and ego motion only)"
+    lines = ["stages and their options (set with --set STAGE.OPTION=VALUE):"]
+    for name, cls in stages.items():
+        req = f" (requires {', '.join(cls.requires)})" if cls.requires else ""
+        lines.append(f"  {name}{req}: {(cls.__doc__ or '').strip().splitlines()[0] if cls.__doc__ else ''}")
+        for f in dataclasses.fields(cls.Config):
+            lines.append(f"      {f.name} = {f.default!r}")
+    return "\n".join(lines)
+
+
+def build_stages(names: str | None, sets: list[str]):
+    """Stage instances for ``--stages a,b`` (dependencies added) with ``--set`` overrides."""
+    from .stage import make_config
+
+    registry = _stage_registry()
+    wanted = list(registry) if names in (None, "all") else [n.strip() for n in names.split(",") if n.strip()]
+    for n in wanted:
+        if n not in registry:
+            raise InputError(f"unknown stage '{n}' (available: {', '.join(registry) or 'none'})")
+    i = 0
+    while i < len(wanted):  # add what the selected stages require
+        for r in registry[wanted[i]].requires:
+            if r not in wanted:
+                wanted.append(r)
+        i += 1
+    overrides: dict[str, dict[str, str]] = {}
+    for s in sets:
+        key, sep, value = s.partition("=")
+        stage, dot, opt = key.partition(".")
+        if not sep or not dot:
+            raise InputError(f"--set takes STAGE.OPTION=VALUE, got '{s}'")
+        if stage not in wanted:
+            raise InputError(f"--set names stage '{stage}', which is not selected")
+        overrides.setdefault(stage, {})[opt] = value
+    stages = []
+    for n in wanted:
+        try:
+            cfg = make_config(registry[n].Config, overrides.get(n, {}))
+        except ValueError as e:
+            raise InputError(f"stage '{n}': {e}") from None
+        stages.append(registry[n](cfg))
+    return stages
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from .runner import Runner
+    from .sources import open_source
+
+    source = open_source(args.source, args.calib, args.kind)
+    stages = build_stages(args.stages, args.set)
+    summary = Runner(source, args.out, stages, debug=args.debug, force=args.force).run(
+        progress=not args.quiet, limit=args.limit)
+    _print_summary(summary)
+    return 0
+
+
+def _print_summary(summary) -> None:
+    print(f"wrote {summary.frames} frames to {summary.out}/frames "
+          f"({summary.computed} computed, {summary.reused} kept) in {summary.seconds:.1f} s")
+    for name, t in summary.timings.items():
+        print(f"  {name:<12} {t['mean_ms']:8.2f} ms/frame (p90 {t['p90_ms']:.2f})")
+
+
+def cmd_synth(args: argparse.Namespace) -> int:
+    from .synth import synthesize
+
+    if args.frames < 1:
+        raise InputError("--frames must be at least 1")
+    out = synthesize(Path(args.out), frames=args.frames, seed=args.seed, preset=args.preset,
+                     progress=not args.quiet)
+    print(f"wrote {args.frames} synthetic frames ({args.preset}, seed {args.seed}) to {out}")
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from .runner import Runner
+    from .sources import open_source
+    from .synth import synthesize
+
+    out = Path(args.out)
+    data = synthesize(out / "synth", frames=args.frames, seed=args.seed, preset=args.preset,
+                      progress=not args.quiet)
+    summary = Runner(open_source(data), out / "run", build_stages(None, []), force=True).run(
+        progress=not args.quiet)
+    _print_summary(summary)
+    print(f"run folder: {summary.out}   (check it with: twin validate {summary.out})")
+    return 0
+
+
+def cmd_validate(args: argparse.Namespace) -> int:
+    from .validate import validate_run
+
+    errors, count = validate_run(Path(args.run_dir))
+    for e in errors:
+        print(e, file=sys.stderr)
+    if errors:
+        print(f"{len(errors)} problem(s) in {args.run_dir}", file=sys.stderr)
+        return 1
+    print(f"{count} frames valid in {args.run_dir}")
+    return 0
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    from .calibrate import calibrate_chessboard
+
+    calibrate_chessboard(args.images, args.board, args.square, Path(args.out),
+                         height=args.height, pitch=args.pitch)
+    return 0
+
+
+def cmd_schema(args: argparse.Namespace) -> int:
+    from .schema import schema_text
+
+    sys.stdout.write(schema_text())
+    return 0
+
+
+def parser() -> argparse.ArgumentParser:
+    fmt = argparse.RawDescriptionHelpFormatter
+    p = argparse.ArgumentParser(
+        prog="twin", formatter_class=fmt,
+        description="Driving video (mono or stereo, calibrated) to a per-frame 3D digital twin.\n"
+                    "Stages write per-frame scene JSON; viewers and evaluations read it.",
+        epilog="start with:  twin demo        (a synthetic sequence through every stage)")
+    p.add_argument("--version", action="version", version=f"twin {__version__}")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    d = sub.add_parser("demo", help="synthesise a sequence and run every stage on it", formatter_class=fmt)
+    d.add_argument("--out", default="twin-demo", help="folder for the synthetic data and the run (default: %(default)s)")
+    d.add_argument("--frames", type=int, default=60, help="number of frames (default: %(default)s)")
+    d.add_argument("--seed", type=int, default=0, help="scene seed (default: %(default)s)")
+    d.add_argument("--preset", choices=("small", "kitti"), default="small", help="image size preset (default: %(default)s)")
+    d.add_argument("--quiet", action="store_true", help="no progress bars")
+    d.set_defaults(func=cmd_demo)
+
+    r = sub.add_parser("run", help="run stages on a video, image folder, stereo folders or a KITTI layout",
+                       formatter_class=fmt, epilog=_stages_epilog())
+    r.add_argument("source", help="video file, image folder, stereo folder (left/ right/), KITTI raw/tracking/"
+                                  "odometry/object folder, or a 'twin synth' folder")
+    r.add_argument("--out", required=True, help="run folder to write (resumed if it holds the same run)")
+    r.add_argument("--calib", help="calibration file (twin YAML/JSON or KITTI .txt); needed where the layout has none")
+    r.add_argument("--kind", help="source kind instead of auto-detection: video, images, stereo, synthetic, "
+                                  "kitti-raw, kitti-tracking, kitti-odometry, kitti-object")
+    r.add_argument("--stages", help="comma-separated stages (default: all); required stages are added")
+    r.add_argument("--set", action="append", default=[], metavar="STAGE.OPTION=VALUE", help="stage option")
+    r.add_argument("--debug", action="store_true", help="write per-stage debug images")
+    r.add_argument("--limit", type=int, help="process only the first N frames")
+    r.add_argument("--force", action="store_true", help="replace a run made with another configuration")
+    r.add_argument("--quiet", action="store_true", help="no progress bar")
+    r.set_defaults(func=cmd_run)
+
+    s = sub.add_parser("synth", help="render a synthetic stereo sequence with exact ground-truth scenes")
+    s.add_argument("--out", required=True, help="output folder")
+    s.add_argument("--frames", type=int, default=60, help="number of frames (default: %(default)s)")
+    s.add_argument("--seed", type=int, default=0, help="scene seed (default: %(default)s)")
+    s.add_argument("--preset", choices=("small", "kitti"), default="small",
+                   help="small = 640x360 for tests, kitti = 1242x375 for benchmarks (default: %(default)s)")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.set_defaults(func=cmd_synth)
+
+    c = sub.add_parser("calibrate", help="intrinsics and distortion from chessboard images")
+    c.add_argument("images", nargs="+", help="chessboard images or folders of them")
+    c.add_argument("--board", default="9x6", help="inner corners per row x per column (default: %(default)s)")
+    c.add_argument("--square", type=float, default=0.025, help="square size in metres (default: %(default)s)")
+    c.add_argument("--out", required=True, help="calibration file to write (.yaml or .json)")
+    c.add_argument("--height", type=float, default=1.5, help="camera height above the road, m (default: %(default)s)")
+    c.add_argument("--pitch", type=float, default=0.0, help="downward camera pitch, rad (default: %(default)s)")
+    c.set_defaults(func=cmd_calibrate)
+
+    v = sub.add_parser("validate", help="check every frame of a run folder against the scene schema")
+    v.add_argument("run_dir", help="run folder written by 'twin run' or 'twin demo'")
+    v.set_defaults(func=cmd_validate)
+
+    sc = sub.add_parser("schema", help="print the scene JSON Schema")
+    sc.set_defaults(func=cmd_schema)
+
+    e = sub.add_parser("eval", help="accuracy evaluations on real or synthetic data (last stdout line: JSON metrics)")
+    esub = e.add_subparsers(dest="evaluation", required=True, metavar="EVALUATION")
+    for name, (help_text, add) in EVALS.items():
+        add(esub.add_parser(name, help=help_text))
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (InputError, StageError) as e:
+        print(f"twin: error: {e}", file=sys.stderr)
+        return 2 if isinstance(e, InputError) else 1
+    except KeyboardInterrupt:
+        print("twin: interrupted; run the same command again to resume", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return 141
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,328 @@
+"""Frame sources: video files, image folders, stereo folders, KITTI layouts, synthetic runs.
+
+Every source is random-access (``len`` and ``source.frame(i)``) so an interrupted run can
+resume anywhere; images decode lazily. Calibration comes from the layout where it has
+one (KITTI, synthetic) or from ``--calib FILE``.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from . import calib as calib_io
+from .calib import Calibration
+from .errors import InputError
+from .stage import FrameInput
+
+IMAGE_EXTS = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".webp"}
+VIDEO_EXTS = {".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg"}
+KINDS = ("video", "images", "stereo", "synthetic", "kitti-raw", "kitti-tracking",
+         "kitti-odometry", "kitti-object")
+
+
+def read_image(path: Path) -> np.ndarray:
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise InputError(f"cannot decode image: {path}")
+    return img
+
+
+def image_size(path: Path) -> tuple[int, int]:
+    """(width, height) of an image file."""
+    img = read_image(path)
+    return img.shape[1], img.shape[0]
+
+
+def list_images(folder: Path) -> list[Path]:
+    if not folder.is_dir():
+        raise InputError(f"not a folder: {folder}")
+    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_EXTS and p.is_file())
+    if not files:
+        other = sum(1 for p in folder.iterdir() if p.is_file())
+        what = f"{other} files but none is an image" if other else "it is empty"
+        raise InputError(f"no images in {folder} ({what})")
+    return files
+
+
+@dataclass
+class Source:
+    """A sequence of frames with calibration. Subclasses only fill the fields."""
+
+    path: Path
+    kind: str
+    left: list[Path]
+    calib: Calibration
+    right: list[Path] | None = None
+    timestamps: list[float] | None = None
+    fps: float = 10.0
+    ego: list[dict | None] | None = None
+    per_frame_calib: list[Calibration] | None = None
+
+    def __len__(self) -> int:
+        return len(self.left)
+
+    def frame(self, i: int) -> FrameInput:
+        if not 0 <= i < len(self):
+            raise IndexError(i)
+        ts = self.timestamps[i] if self.timestamps else i / self.fps
+        right = self.right[i] if self.right else None
+        return FrameInput(
+            index=i, timestamp=float(ts),
+            calib=self.per_frame_calib[i] if self.per_frame_calib else self.calib,
+            image_path=str(self.left[i]),
+            ego=self.ego[i] if self.ego else None,
+            load_image=lambda p=self.left[i]: read_image(p),
+            load_right=(lambda p=right: read_image(p)) if right else None,
+        )
+
+    def describe(self) -> dict:
+        return {"path": str(self.path), "kind": self.kind, "frames": len(self),
+                "stereo": self.right is not None}
+
+    def check(self) -> None:
+        """Fail early on the first frame: decodable, left/right sizes agree with calibration."""
+        first = read_image(self.left[0])
+        h, w = first.shape[:2]
+        if self.right:
+            if len(self.right) != len(self.left):
+                raise InputError(f"{self.path}: {len(self.left)} left but {len(self.right)} right images")
+            rh, rw = read_image(self.right[0]).shape[:2]
+            if (rw, rh) != (w, h):
+                raise InputError(f"{self.path}: left images are {w}x{h} but right images are {rw}x{rh}")
+        k = self.calib.camera.intrinsics
+        if (k.width, k.height) != (w, h):
+            raise InputError(f"{self.path}: images are {w}x{h} but the calibration is for {k.width}x{k.height}")
+
+
+class VideoSource(Source):
+    """A video file, read sequentially and seeked only when a run resumes."""
+
+    def __init__(self, path: Path, calib_file: Path | None):
+        cap = cv2.VideoCapture(str(path))
+        ok, first = cap.read() if cap.isOpened() else (False, None)
+        if not ok:
+            raise InputError(f"cannot read video: {path}")
+        if calib_file is None:
+            raise InputError(f"no calibration found for {path}; pass --calib FILE (make one with 'twin calibrate')")
+        n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+        fps = cap.get(cv2.CAP_PROP_FPS) or 30.0
+        h, w = first.shape[:2]
+        self._cap, self._pos, self._first = cap, 1, first
+        super().__init__(path, "video", [path] * max(n, 1), calib_io.load(calib_file, w, h), fps=fps)
+
+    def _read(self, i: int) -> np.ndarray:
+        if i == 0:
+            return self._first
+        if i != self._pos:
+            self._cap.set(cv2.CAP_PROP_POS_FRAMES, i)
+        ok, img = self._cap.read()
+        if not ok:
+            raise InputError(f"{self.path}: cannot read frame {i} of {len(self)} (truncated video?)")
+        self._pos = i + 1
+        return img
+
+    def frame(self, i: int) -> FrameInput:
+        f = super().frame(i)
+        f.image_path = None  # the runner stores video frames in the run folder
+        f.load_image = lambda: self._read(i)
+        return f
+
+    def check(self) -> None:
+        k = self.calib.camera.intrinsics
+        h, w = self._first.shape[:2]
+        if (k.width, k.height) != (w, h):
+            raise InputError(f"{self.path}: video is {w}x{h} but the calibration is for {k.width}x{k.height}")
+
+
+def _need_calib(path: Path, calib_file: Path | None, size_from: Path) -> Calibration:
+    if calib_file is None:
+        raise InputError(f"no calibration found for {path}; pass --calib FILE (make one with 'twin calibrate')")
+    w, h = image_size(size_from)
+    return calib_io.load(calib_file, w, h)
+
+
+def _calib_or(path_in_layout: Path, calib_file: Path | None, size_from: Path) -> Calibration:
+    if calib_file is not None:
+        return _need_calib(path_in_layout, calib_file, size_from)
+    if not path_in_layout.is_file():
+        raise InputError(f"calibration file missing: {path_in_layout} (or pass --calib FILE)")
+    w, h = image_size(size_from)
+    return calib_io.load(path_in_layout, w, h)
+
+
+def _read_floats(path: Path) -> np.ndarray:
+    try:
+        return np.loadtxt(path, ndmin=2)
+    except ValueError as e:
+        raise InputError(f"{path}: malformed numbers ({e})") from None
+
+
+def _ego_from_poses(poses: np.ndarray, times: np.ndarray) -> list[dict | None]:
+    """Ego speed and yaw rate from KITTI odometry camera poses (3x4 per row, camera 0
+    in the first camera's frame; camera y points down, so yaw about ego z is -rotation about y)."""
+    T = poses.reshape(-1, 3, 4)
+    out: list[dict | None] = []
+    for i in range(len(T)):
+        j, k = (i - 1, i) if i > 0 else (0, 1)
+        if k >= len(T):
+            out.append(None)
+            continue
+        dt = float(times[k] - times[j]) or 0.1
+        rel_R = T[j, :, :3].T @ T[k, :, :3]
+        dyaw = -np.arctan2(rel_R[0, 2], rel_R[2, 2])
+        dist = float(np.linalg.norm(T[k, :, 3] - T[j, :, 3]))
+        out.append({"speed": dist / dt, "yaw_rate": float(dyaw / dt), "source": "poses"})
+    return out
+
+
+def _ego_from_oxts(oxts: np.ndarray) -> list[dict | None]:
+    # OXTS columns: 8 vf (forward speed, m/s), 22 wu (yaw rate about the up axis, rad/s)
+    return [{"speed": float(r[8]), "yaw_rate": float(r[22]), "source": "gps"} for r in oxts]
+
+
+def _frame_ids(files: list[Path]) -> list[int]:
+    ids = []
+    for f in files:
+        m = re.search(r"(\d+)$", f.stem)
+        ids.append(int(m.group(1)) if m else len(ids))
+    return ids
+
+
+def open_synthetic(path: Path, calib_file: Path | None) -> Source:
+    meta = json.loads((path / "synth.json").read_text())
+    left = list_images(path / "left")
+    cal = _calib_or(path / "calib.yaml", calib_file, left[0])
+    right = list_images(path / "right") if (path / "right").is_dir() else None
+    fps = float(meta.get("fps", 10.0))
+    ego = None
+    truth = path / "truth"
+    if truth.is_dir():
+        ego = []
+        for f in left:
+            t = truth / f"{f.stem}.json"
+            ego.append(json.loads(t.read_text()).get("ego") if t.is_file() else None)
+    return Source(path, "synthetic", left, cal, right, fps=fps, ego=ego)
+
+
+def open_odometry(path: Path, calib_file: Path | None) -> Source:
+    left = list_images(path / "image_2")
+    right = list_images(path / "image_3") if (path / "image_3").is_dir() else None
+    cal = _calib_or(path / "calib.txt", calib_file, left[0])
+    times = _read_floats(path / "times.txt")[:, 0] if (path / "times.txt").is_file() else None
+    ego = None
+    poses = path.parent.parent / "poses" / f"{path.name}.txt"
+    if poses.is_file() and times is not None:
+        p = _read_floats(poses)
+        ego = _ego_from_poses(p[: len(left)], times[: len(left)])
+    ts = [float(times[i]) for i in _frame_ids(left)] if times is not None else None
+    return Source(path, "kitti-odometry", left, cal, right, timestamps=ts, ego=ego)
+
+
+def open_tracking(path: Path, calib_file: Path | None) -> Source:
+    """``training/image_02/NNNN`` (a tracking sequence)."""
+    seq, root = path.name, path.parent.parent
+    left = list_images(path)
+    right_dir = root / "image_03" / seq
+    right = list_images(right_dir) if right_dir.is_dir() else None
+    cal = _calib_or(root / "calib" / f"{seq}.txt", calib_file, left[0])
+    ids = _frame_ids(left)
+    ego = None
+    oxts_file = root / "oxts" / f"{seq}.txt"
+    if oxts_file.is_file():
+        oxts = _ego_from_oxts(_read_floats(oxts_file))
+        ego = [oxts[i] if i < len(oxts) else None for i in ids]
+    return Source(path, "kitti-tracking", left, cal, right, timestamps=[i / 10.0 for i in ids], ego=ego)
+
+
+def open_raw(path: Path, calib_file: Path | None) -> Source:
+    """A raw drive folder ``DATE/DRIVE_sync`` (or its ``image_02/data``)."""
+    if path.name == "data":
+        path = path.parent.parent
+    left = list_images(path / "image_02" / "data")
+    rdir = path / "image_03" / "data"
+    right = list_images(rdir) if rdir.is_dir() else None
+    date = path.parent
+    cal_file = next((p for p in (date / "calib_cam_to_cam.txt", date / "calib_tracking_format.txt")
+                     if p.is_file()), date / "calib_cam_to_cam.txt")
+    cal = _calib_or(cal_file, calib_file, left[0])
+    ids = _frame_ids(left)
+    return Source(path, "kitti-raw", left, cal, right, timestamps=[i / 10.0 for i in ids])
+
+
+def open_object(path: Path, calib_file: Path | None) -> Source:
+    """KITTI object ``training``/``testing``: unrelated frames, each with its own calibration."""
+    left = list_images(path / "image_2")
+    rdir = path / "image_3"
+    right = list_images(rdir) if rdir.is_dir() else None
+    per_frame = []
+    for f in left:
+        per_frame.append(_calib_or(path / "calib" / f"{f.stem}.txt", calib_file, f))
+    return Source(path, "kitti-object", left, per_frame[0], right, per_frame_calib=per_frame)
+
+
+def open_images(path: Path, calib_file: Path | None) -> Source:
+    left = list_images(path)
+    return Source(path, "images", left, _need_calib(path, calib_file, left[0]))
+
+
+def open_stereo(path: Path, calib_file: Path | None) -> Source:
+    names = ("left", "right") if (path / "left").is_dir() else ("image_2", "image_3")
+    left, right = list_images(path / names[0]), list_images(path / names[1])
+    cal = _need_calib(path, calib_file, left[0])
+    return Source(path, "stereo", left, cal, right)
+
+
+def detect_kind(path: Path) -> str:
+    if path.is_file():
+        if path.suffix.lower() in VIDEO_EXTS:
+            return "video"
+        raise InputError(f"not a video file (expected one of {', '.join(sorted(VIDEO_EXTS))}): {path}")
+    if not path.is_dir():
+        raise InputError(f"no such file or folder: {path}")
+    if (path / "synth.json").is_file():
+        return "synthetic"
+    if (path / "image_2").is_dir() and (path / "calib").is_dir():
+        return "kitti-object"
+    if (path / "image_2").is_dir() and (path / "calib.txt").is_file():
+        return "kitti-odometry"
+    if path.parent.name == "image_02" and (path.parent.parent / "calib").is_dir():
+        return "kitti-tracking"
+    if (path / "image_02" / "data").is_dir() or (path.name == "data" and path.parent.name == "image_02"):
+        return "kitti-raw"
+    if ((path / "left").is_dir() and (path / "right").is_dir()) or \
+       ((path / "image_2").is_dir() and (path / "image_3").is_dir()):
+        return "stereo"
+    return "images"
+
+
+OPENERS: dict[str, Callable[[Path, Path | None], Source]] = {
+    "synthetic": open_synthetic, "kitti-object": open_object, "kitti-odometry": open_odometry,
+    "kitti-tracking": open_tracking, "kitti-raw": open_raw, "stereo": open_stereo,
+    "images": open_images,
+}
+
+
+def open_source(path: str | Path, calib_file: str | Path | None = None, kind: str | None = None) -> Source:
+    """Open ``path`` as a frame source (kind auto-detected unless given)."""
+    path = Path(path).absolute()
+    cf = Path(calib_file) if calib_file else None
+    if cf is not None and not cf.is_file():
+        raise InputError(f"calibration file not found: {cf}")
+    kind = kind or detect_kind(path)
+    if not path.exists():
+        raise InputError(f"no such file or folder: {path}")
+    if kind == "video":
+        src: Source = VideoSource(path, cf)
+    elif kind in OPENERS:
+        src = OPENERS[kind](path, cf)
+    else:
+        raise InputError(f"unknown source kind '{kind}' (one of {', '.join(KINDS)})")
+    src.check()
+    return src
