@@ -59,7 +59,7 @@ def calibrate_chessboard(items: list[str], board_text: str, square: float, out: 
     grid = np.zeros((board[0] * board[1], 3), np.float32)
     grid[:, :2] = np.mgrid[0: board[0], 0: board[1]].T.reshape(-1, 2) * square
     obj_pts, img_pts, size, used, skipped = [], [], None, [], []
-    for f in tqdm(files, unit="image", disable=not progress, desc="corners"):
+    for f in tqdm(files, unit="image", disable=None if progress else True, desc="corners"):
         img = cv2.imread(str(f), cv2.IMREAD_GRAYSCALE)
         if img is None:
             raise InputError(f"cannot decode image: {f}")

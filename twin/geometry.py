@@ -199,13 +199,14 @@ class Camera:
         Rce = self.R.T  # ego -> camera rotation
         M = np.column_stack((Rce[:, 0], Rce[:, 1], -Rce @ self.t))
         H = self.intrinsics.K @ M
-        return H / H[2, 2]
+        return H / np.linalg.norm(H)  # H[2, 2] is 0 for a level camera: scale by the norm
 
     def horizon_v(self) -> float:
-        """Image row of the horizon at the principal point column (for a level-ish camera)."""
-        far = self.cam_to_ego(np.zeros(3))[0] + np.array([1e6, 0.0, -self.height])
-        uv, _ = self.project_ego(far)
-        return float(uv[0, 1])
+        """Image row where the ground's vanishing line crosses the principal point column,
+        for the ego's forward direction (undistorted pixels)."""
+        d = self.R.T @ np.array([1.0, 0.0, 0.0])  # forward direction in the camera frame
+        k = self.intrinsics
+        return float(k.fy * d[1] / d[2] + k.cy)
 
 
 @dataclass(frozen=True)

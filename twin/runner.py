@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from pydantic import ValidationError
 from tqdm import tqdm
 
 from . import __version__
@@ -272,7 +273,13 @@ class Runner:
             if not (self.out / rel).is_file():
                 write_image(self.out / rel, f.image)
             image = rel.as_posix()
-        scene = merge(base_frame(f, image), outputs)
+        try:
+            scene = merge(base_frame(f, image), outputs)
+        except ValidationError as e:
+            first = e.errors()[0]
+            where = ".".join(str(x) for x in first["loc"])
+            raise StageError(f"frame {i}: the stages' output breaks the scene schema at '{where}': "
+                             f"{first['msg']} (stages: {', '.join(outputs)})") from None
         write_json(frame_path, scene.model_dump(mode="json"))
         self._last = f
         return True
@@ -282,7 +289,8 @@ class Runner:
         n = len(self.source) if limit is None else min(limit, len(self.source))
         computed = reused = 0
         t0 = time.perf_counter()
-        bar = tqdm(total=n, unit="frame", disable=not progress, desc=self.out.name, dynamic_ncols=True)
+        # disable=None: tqdm stays silent when stderr is not a terminal (logs, CI)
+        bar = tqdm(total=n, unit="frame", disable=None if progress else True, desc=self.out.name, dynamic_ncols=True)
         try:
             for i in range(n):
                 self._stage_ms = 0.0
@@ -298,7 +306,7 @@ class Runner:
             bar.close()
             seconds = time.perf_counter() - t0
             done = sum(1 for _ in (self.out / "frames").glob("*.json")) if (self.out / "frames").is_dir() else 0
-            self._write_run_json(digest, "done" if done >= n else "incomplete",
+            self._write_run_json(digest, "done" if done >= len(self.source) else "incomplete",
                                  {"frames_done": done, "computed": computed, "reused": reused,
                                   "seconds": round(seconds, 3), "timings_ms": self.timings.summary()})
         return RunSummary(self.out, n, computed, reused, seconds, self.timings.summary())

@@ -1,0 +1,74 @@
+"""The command line as a user meets it: one clear line on bad input, no tracebacks."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from .conftest import data_path
+
+
+def twin(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "twin", *map(str, args)], capture_output=True,
+                          text=True, cwd=cwd, timeout=300)
+
+
+def assert_one_line_error(res, needle):
+    assert res.returncode != 0
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1, res.stderr
+    assert lines[0].startswith("twin: error:") and needle in lines[0], lines[0]
+    assert "Traceback" not in res.stderr
+
+
+@pytest.mark.parametrize("command", ["demo", "run", "synth", "calibrate", "validate", "eval", "schema"])
+def test_every_command_has_help(command):
+    res = twin(command, "--help")
+    assert res.returncode == 0 and "usage: twin" in res.stdout
+
+
+def test_bad_inputs_one_line(tmp_path, image_folder, calib_file):
+    assert_one_line_error(twin("run", tmp_path / "missing", "--out", tmp_path / "o"), "no such file")
+    assert_one_line_error(twin("run", image_folder, "--out", tmp_path / "o"), "pass --calib")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("camera: {fx: [")
+    assert_one_line_error(twin("run", image_folder, "--calib", bad, "--out", tmp_path / "o"), "malformed")
+    assert_one_line_error(twin("run", image_folder, "--calib", calib_file, "--out", tmp_path / "o",
+                               "--stages", "nope"), "unknown stage")
+    assert_one_line_error(twin("validate", tmp_path), "no frames")
+    assert_one_line_error(twin("calibrate", image_folder, "--out", tmp_path / "c.yaml"), "found the 9x6 board in 0")
+
+
+def test_run_then_validate_and_rerun_keeps_frames(tmp_path, image_folder, calib_file):
+    out = tmp_path / "run"
+    res = twin("run", image_folder, "--calib", calib_file, "--out", out, "--quiet")
+    assert res.returncode == 0, res.stderr
+    assert twin("validate", out).returncode == 0
+    before = (out / "frames" / "000002.json").read_bytes()
+    res = twin("run", image_folder, "--calib", calib_file, "--out", out, "--quiet")
+    assert "5 kept" in res.stdout
+    assert (out / "frames" / "000002.json").read_bytes() == before
+    (out / "frames" / "000002.json").write_text('{"index": 2}')
+    res = twin("validate", out)
+    assert res.returncode == 1 and "000002.json" in res.stderr
+
+
+def test_kitti_odometry_run_finds_calibration(tmp_path):
+    seq = data_path("kitti-odometry", "sequences", "02")
+    out = tmp_path / "odo"
+    res = twin("run", seq, "--out", out, "--quiet")
+    assert res.returncode == 0, res.stderr
+    assert twin("validate", out).stdout.startswith("10 frames valid")
+    frame = json.loads((out / "frames" / "000005.json").read_text())
+    assert frame["camera"]["baseline"] == pytest.approx(0.532, abs=0.002)
+    assert frame["ego"]["source"] == "poses"
+
+
+def test_calibrate_carnd_chessboards(tmp_path):
+    folder = data_path("carnd", "camera_cal")
+    res = twin("calibrate", folder, "--board", "9x6", "--out", tmp_path / "c.yaml")
+    assert res.returncode == 0, res.stderr
+    rms = float(res.stdout.split("RMS reprojection error")[1].split()[0])
+    assert rms < 1.5
+    assert "fx=" in res.stdout and (tmp_path / "c.yaml").is_file()
