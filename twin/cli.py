@@ -4,17 +4,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import sys
 from pathlib import Path
-from typing import Callable
 
 from . import __version__
 from .errors import InputError
 from .runner import StageError
-
-EVALS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None]]] = {}
-"""Evaluations: name -> (one-line help, function adding its arguments and ``func``)."""
-
 
 def _stage_registry():
     from twin.stages import STAGES
@@ -135,6 +131,12 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_eval(args: argparse.Namespace) -> int:
+    metrics = args.eval_module.run(args)
+    print(json.dumps(metrics, sort_keys=True))  # the contract: metrics on the last stdout line
+    return 0
+
+
 def cmd_schema(args: argparse.Namespace) -> int:
     from .schema import schema_text
 
@@ -203,8 +205,13 @@ def parser() -> argparse.ArgumentParser:
 
     e = sub.add_parser("eval", help="accuracy evaluations on real or synthetic data (last stdout line: JSON metrics)")
     esub = e.add_subparsers(dest="evaluation", required=True, metavar="EVALUATION")
-    for name, (help_text, add) in EVALS.items():
-        add(esub.add_parser(name, help=help_text))
+    from .eval import EVALUATIONS, load
+
+    for name in EVALUATIONS:
+        module = load(name)
+        ep = esub.add_parser(name, help=module.HELP, description=module.HELP, formatter_class=fmt)
+        module.add_arguments(ep)
+        ep.set_defaults(func=cmd_eval, eval_module=module)
     return p
 
 

@@ -1,0 +1,16 @@
+"""Evaluations (``twin eval NAME``). Each module defines ``HELP``, ``add_arguments(parser)``
+and ``run(args) -> dict``; the CLI prints the returned metrics as one JSON object on the
+last stdout line. Modules keep heavy imports inside their functions so ``twin --help``
+stays fast."""
+
+from __future__ import annotations
+
+import importlib
+from types import ModuleType
+
+EVALUATIONS: dict[str, str] = {}
+"""Evaluation name -> module path."""
+
+
+def load(name: str) -> ModuleType:
+    return importlib.import_module(EVALUATIONS[name])
