@@ -1,8 +1,13 @@
 """Pipeline stages. Each module holds one stage: a dataclass config and a small class
-over pure functions (see :mod:`twin.stage`). ``STAGES`` lists those available by name."""
+over pure functions (see :mod:`twin.stage`). ``STAGES`` lists those available by name,
+in a sensible default order (the runner sorts by declared requirements anyway)."""
 
 from __future__ import annotations
 
 from twin.stage import Stage
 
-STAGES: dict[str, type[Stage]] = {}
+from .detect import Detect
+from .lift import Lift
+from .track import Track
+
+STAGES: dict[str, type[Stage]] = {s.name: s for s in (Detect, Lift, Track)}

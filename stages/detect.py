@@ -1,0 +1,197 @@
+"""Detection stage: 2D boxes from the bundled NanoDet, a user's YOLO ONNX, or files.
+
+Convention: boxes in image pixels ``(x1, y1, x2, y2)``; scores in [0, 1]. Vehicles,
+people and other objects go to ``objects``; traffic lights to ``traffic_lights``; stop
+signs to ``signs``. 3D fields stay null here (the lift stage fills them).
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from twin.errors import InputError
+from twin.kitti import KITTI_TO_TWIN, read_object_labels, read_tracking_labels
+from twin.stage import Context, Stage, StageConfig
+
+# COCO name -> twin class; every other COCO class becomes "other"
+COCO_TO_TWIN = {"person": "person", "bicycle": "bicycle", "car": "car", "motorcycle": "motorcycle",
+                "bus": "bus", "truck": "truck", "traffic light": "traffic_light", "stop sign": "stop_sign"}
+
+
+@dataclass
+class DetectConfig(StageConfig):
+    backend: str = "nanodet"  # nanodet | yolo | files
+    model: str = ""  # yolo: path of an Ultralytics-style ONNX export; nanodet: optional override
+    boxes: str = ""  # files: KITTI label_2 folder, label_02/NNNN.txt file, or JSONL
+    names: str = ""  # yolo: comma-separated class names when the model carries none
+    score_threshold: float = 0.35
+    iou: float = 0.5
+    keep_other: bool = False  # keep COCO classes outside the twin's (as cls "other")
+    min_height: float = 8.0  # px; smaller boxes are noise at any range that matters
+
+
+@dataclass(frozen=True)
+class Detections:
+    """Columnar detections of one frame: ``boxes (N, 4)`` xyxy px, ``scores (N,)``, ``classes``."""
+
+    boxes: np.ndarray
+    scores: np.ndarray
+    classes: list[str]
+
+    def __len__(self) -> int:
+        return len(self.classes)
+
+
+def to_scene(det: Detections, width: int, height: int, margin: float = 2.0) -> dict:
+    """Scene fragment of detections; boxes touching the image border are ``truncated``."""
+    objects, lights, signs = [], [], []
+    for (x1, y1, x2, y2), s, c in zip(det.boxes.tolist(), det.scores.tolist(), det.classes):
+        box = {"x1": round(x1, 2), "y1": round(y1, 2), "x2": round(x2, 2), "y2": round(y2, 2)}
+        score = round(min(max(s, 0.0), 1.0), 4)
+        if c == "traffic_light":
+            lights.append({"score": score, "box": box})
+        elif c == "stop_sign":
+            signs.append({"kind": "stop", "score": score, "box": box, "text": "STOP"})
+        else:
+            trunc = x1 <= margin or y1 <= margin or x2 >= width - 1 - margin or y2 >= height - 1 - margin
+            objects.append({"cls": c, "score": score, "box": box, "truncated": bool(trunc)})
+    return {"objects": objects, "traffic_lights": lights, "signs": signs}
+
+
+def frame_key(image_path: str | None, index: int) -> int:
+    """The source's own frame number: digits ending the image file name, else the index."""
+    if image_path:
+        m = re.search(r"(\d+)$", Path(image_path).stem)
+        if m:
+            return int(m.group(1))
+    return index
+
+
+class BoxFiles:
+    """Replayed boxes: KITTI object ``label_2/`` folder, tracking ``label_02/NNNN.txt``, or JSONL
+    lines ``{"frame": 12, "cls": "car", "score": 0.9, "box": [x1, y1, x2, y2]}``."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self._by_frame: dict[int, Detections] | None = None
+        if self.path.is_dir():
+            self.kind = "kitti-object"
+        elif self.path.suffix == ".jsonl" and self.path.is_file():
+            self.kind = "jsonl"
+        elif self.path.suffix == ".txt" and self.path.is_file():
+            self.kind = "kitti-tracking"
+        else:
+            raise InputError(f"boxes file or folder not found or unknown format: {self.path}")
+
+    @staticmethod
+    def _from_labels(labels) -> Detections:
+        keep = [lb for lb in labels if lb.kind in KITTI_TO_TWIN]
+        boxes = np.array([lb.box for lb in keep], np.float64).reshape(-1, 4)
+        return Detections(boxes, np.ones(len(keep)), [KITTI_TO_TWIN[lb.kind] for lb in keep])
+
+    def _load_all(self) -> dict[int, Detections]:
+        if self.kind == "kitti-tracking":
+            return {f: self._from_labels(lbs) for f, lbs in read_tracking_labels(self.path).items()}
+        rows: dict[int, list] = {}
+        for n, line in enumerate(self.path.read_text().splitlines()):
+            if not line.strip():
+                continue
+            try:
+                d = json.loads(line)
+                rows.setdefault(int(d["frame"]), []).append(
+                    (list(map(float, d["box"])), float(d.get("score", 1.0)), str(d["cls"])))
+            except (ValueError, KeyError, TypeError):
+                raise InputError(f"{self.path}:{n + 1}: expected {{frame, cls, score, box}}") from None
+        return {f: Detections(np.array([r[0] for r in v]).reshape(-1, 4), np.array([r[1] for r in v]),
+                              [r[2] for r in v]) for f, v in rows.items()}
+
+    def get(self, key: int) -> Detections:
+        if self.kind == "kitti-object":
+            f = self.path / f"{key:06d}.txt"
+            return self._from_labels(read_object_labels(f, key)) if f.is_file() else empty()
+        if self._by_frame is None:
+            self._by_frame = self._load_all()
+        return self._by_frame.get(key, empty())
+
+
+def empty() -> Detections:
+    return Detections(np.zeros((0, 4)), np.zeros(0), [])
+
+
+class Detect(Stage):
+    """2D detection: bundled NanoDet (tiled for wide frames), a YOLO ONNX, or replayed boxes."""
+
+    name = "detect"
+    Config = DetectConfig
+
+    def __init__(self, config: DetectConfig | None = None) -> None:
+        super().__init__(config)
+        c = self.config
+        self._files = None
+        self._net = None
+        if c.backend == "files":
+            if not c.boxes:
+                raise InputError("detect backend 'files' needs --set detect.boxes=PATH")
+            self._files = BoxFiles(c.boxes)
+        elif c.backend not in ("nanodet", "yolo"):
+            raise InputError(f"unknown detect backend '{c.backend}' (nanodet, yolo or files)")
+        elif c.backend == "yolo" and not c.model:
+            raise InputError("detect backend 'yolo' needs --set detect.model=PATH.onnx")
+
+    def _network(self):
+        """The ONNX model, loaded on first use (replayed boxes need none)."""
+        if self._net is None:
+            c = self.config
+            try:
+                if c.backend == "nanodet":
+                    from .detectors.nanodet import DEFAULT_MODEL, NanoDet
+
+                    self._net = NanoDet(c.model or DEFAULT_MODEL)
+                else:
+                    from .detectors.yolo import YoloOnnx
+
+                    names = [n.strip() for n in c.names.split(",")] if c.names else None
+                    self._net = YoloOnnx(c.model, names)
+            except (FileNotFoundError, ValueError) as e:
+                raise InputError(str(e)) from None
+        return self._net
+
+    def detect(self, image: np.ndarray) -> Detections:
+        c = self.config
+        net = self._network()
+        boxes, scores, ids = net.detect(image, score_threshold=c.score_threshold, iou=c.iou)
+        classes = [COCO_TO_TWIN.get(net.class_names[i], "other") for i in ids.tolist()]
+        return Detections(boxes.astype(np.float64), scores.astype(np.float64), classes)
+
+    def process(self, ctx: Context) -> dict:
+        c = self.config
+        k = ctx.calib.camera.intrinsics
+        if self._files is not None:
+            det = self._files.get(frame_key(ctx.frame.image_path, ctx.frame.index))
+        else:
+            det = self.detect(ctx.frame.image)
+        h = det.boxes[:, 3] - det.boxes[:, 1]
+        keep = (h >= c.min_height) & np.array([c.keep_other or x != "other" for x in det.classes], bool)
+        det = Detections(det.boxes[keep], det.scores[keep], [x for x, m in zip(det.classes, keep) if m])
+        if self._files is None and ctx.frame.load_image is not None:
+            ctx.debug("boxes", draw(ctx.frame.image, det))
+        return to_scene(det, k.width, k.height)
+
+
+def draw(image: np.ndarray, det: Detections) -> np.ndarray:
+    import cv2
+
+    from twin.palette import class_color
+
+    out = image.copy()
+    for (x1, y1, x2, y2), s, c in zip(det.boxes.astype(int).tolist(), det.scores.tolist(), det.classes):
+        color = class_color(c)
+        cv2.rectangle(out, (x1, y1), (x2, y2), color, 2)
+        cv2.putText(out, f"{c} {s:.2f}", (x1, max(y1 - 4, 10)), cv2.FONT_HERSHEY_SIMPLEX, 0.4, color, 1,
+                    cv2.LINE_AA)
+    return out

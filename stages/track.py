@@ -1,0 +1,250 @@
+"""Tracking stage: ids across frames and a constant-velocity Kalman filter on the ground.
+
+Association is ByteTrack-style: confident detections are matched to tracks first, the
+rest then get a chance at the tracks left over; each match is an optimal assignment
+(scipy's Hungarian solver) on 2D overlap and ground distance. Each track filters its
+ground position ``(x, y)`` and velocity in the ego frame. When the frame knows the ego's
+motion (speed, yaw rate) tracks are carried into the new ego frame first, so velocities
+are world velocities (expressed in ego axes); otherwise they are relative to the ego.
+
+Convention: ego frame (x forward, y left, m), m/s, frame timestamps in s.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from twin.stage import Context, Stage, StageConfig
+
+VEHICLES = {"car", "truck", "bus"}
+
+
+@dataclass
+class TrackConfig(StageConfig):
+    high_score: float = 0.5  # first association round
+    min_hits: int = 2  # matches before a track reports velocity and motion
+    max_age: int = 4  # missed frames before a track is dropped
+    accel_sigma: float = 2.0  # m/s², process noise of the constant-velocity model
+    range_sigma: float = 0.05  # relative range noise of ground lifting (grows with range)
+    gate_sigma: float = 4.0  # Mahalanobis-like gate on ground distance
+    min_iou: float = 0.05  # 2D overlap below which a pair needs a close ground match
+    moving_speed: float = 1.0  # m/s: above this a track is moving (with hysteresis below)
+
+
+@dataclass
+class TrackState:
+    id: int
+    cls: str
+    x: np.ndarray  # state [x, y, vx, vy]
+    P: np.ndarray  # 4x4 covariance
+    box: np.ndarray  # last 2D box
+    hits: int = 1
+    misses: int = 0
+    moving: bool = False
+    was_moving: bool = False
+
+
+def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Pairwise IoU of ``(N, 4)`` and ``(M, 4)`` xyxy boxes."""
+    a, b = a.reshape(-1, 1, 4), b.reshape(1, -1, 4)
+    w = np.clip(np.minimum(a[..., 2], b[..., 2]) - np.maximum(a[..., 0], b[..., 0]), 0, None)
+    h = np.clip(np.minimum(a[..., 3], b[..., 3]) - np.maximum(a[..., 1], b[..., 1]), 0, None)
+    inter = w * h
+    area = lambda x: (x[..., 2] - x[..., 0]) * (x[..., 3] - x[..., 1])  # noqa: E731
+    return inter / np.maximum(area(a) + area(b) - inter, 1e-9)
+
+
+def measurement_cov(xy: np.ndarray, origin: np.ndarray, rel_sigma: float) -> np.ndarray:
+    """2x2 covariance of a lifted ground point: long along the viewing ray (range error
+    grows with range), narrow across it."""
+    d = xy - origin
+    r = max(float(np.linalg.norm(d)), 1.0)
+    u = d / r
+    s_r = 0.2 + rel_sigma * r
+    s_t = 0.1 + 0.005 * r
+    R = np.array([[u[0], -u[1]], [u[1], u[0]]])
+    return R @ np.diag([s_r**2, s_t**2]) @ R.T
+
+
+def ego_transform(dt: float, speed: float | None, yaw_rate: float | None) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation and translation taking points of the previous ego frame into the current one."""
+    if speed is None or yaw_rate is None:
+        return np.eye(2), np.zeros(2)
+    dpsi = yaw_rate * dt
+    # the ego drove an arc; for small dpsi the chord points at half the turn
+    chord = np.array([np.cos(dpsi / 2), np.sin(dpsi / 2)]) * speed * dt
+    c, s = np.cos(-dpsi), np.sin(-dpsi)
+    R = np.array([[c, -s], [s, c]])
+    return R, -R @ chord
+
+
+def predict(t: TrackState, dt: float, R: np.ndarray, shift: np.ndarray, accel_sigma: float) -> None:
+    """Carry a track into the current ego frame and advance it by ``dt``."""
+    T = np.zeros((4, 4))
+    T[:2, :2] = R
+    T[2:, 2:] = R
+    t.x = T @ t.x
+    t.x[:2] += shift
+    t.P = T @ t.P @ T.T
+    F = np.eye(4)
+    F[0, 2] = F[1, 3] = dt
+    q = accel_sigma**2
+    G = np.array([[dt**2 / 2, 0], [0, dt**2 / 2], [dt, 0], [0, dt]])
+    t.x = F @ t.x
+    t.P = F @ t.P @ F.T + G @ G.T * q
+
+
+def update(t: TrackState, z: np.ndarray, Rz: np.ndarray) -> None:
+    H = np.zeros((2, 4))
+    H[0, 0] = H[1, 1] = 1.0
+    S = H @ t.P @ H.T + Rz
+    K = t.P @ H.T @ np.linalg.inv(S)
+    t.x = t.x + K @ (z - H @ t.x)
+    t.P = (np.eye(4) - K @ H) @ t.P
+
+
+def compatible(a: str, b: str) -> bool:
+    return a == b or (a in VEHICLES and b in VEHICLES)
+
+
+def match(tracks: list[TrackState], idx_t: list[int], dets: list[dict], idx_d: list[int],
+          cfg: TrackConfig, origin: np.ndarray) -> list[tuple[int, int]]:
+    """Optimal assignment of detections ``idx_d`` to tracks ``idx_t``."""
+    if not idx_t or not idx_d:
+        return []
+    tb = np.array([tracks[i].box for i in idx_t])
+    db = np.array([dets[j]["_box"] for j in idx_d])
+    iou = box_iou(tb, db)
+    cost = np.full(iou.shape, 1e6)
+    for a, i in enumerate(idx_t):
+        t = tracks[i]
+        for b, j in enumerate(idx_d):
+            d = dets[j]
+            if not compatible(t.cls, d["cls"]):
+                continue
+            S = t.P[:2, :2] + measurement_cov(d["_xy"], origin, cfg.range_sigma)
+            r = d["_xy"] - t.x[:2]
+            m = float(np.sqrt(r @ np.linalg.solve(S, r)))
+            if m > cfg.gate_sigma and iou[a, b] < 0.3:
+                continue
+            if iou[a, b] < cfg.min_iou and m > cfg.gate_sigma / 2:
+                continue
+            cost[a, b] = (1.0 - iou[a, b]) + 0.25 * min(m / cfg.gate_sigma, 1.0)
+    rows, cols = linear_sum_assignment(cost)
+    return [(idx_t[r], idx_d[c]) for r, c in zip(rows, cols) if cost[r, c] < 1e5]
+
+
+class Tracker:
+    """The tracking state machine over per-frame lifted objects (pure of I/O)."""
+
+    def __init__(self, cfg: TrackConfig) -> None:
+        self.cfg = cfg
+        self.tracks: list[TrackState] = []
+        self.next_id = 1
+        self.last_time: float | None = None
+
+    def step(self, objects: list[dict], timestamp: float, ego: dict | None, origin: np.ndarray) -> list[dict]:
+        cfg = self.cfg
+        dt = 0.1 if self.last_time is None else max(timestamp - self.last_time, 1e-3)
+        self.last_time = timestamp
+        ego = ego or {}
+        R, shift = ego_transform(dt, ego.get("speed"), ego.get("yaw_rate"))
+        for t in self.tracks:
+            predict(t, dt, R, shift, cfg.accel_sigma)
+
+        dets = []
+        for o in objects:
+            if o.get("center") is None or o.get("box") is None:
+                continue
+            b = o["box"]
+            dets.append(dict(o, _box=np.array([b["x1"], b["y1"], b["x2"], b["y2"]]),
+                             _xy=np.array(o["center"][:2])))
+        high = [j for j, d in enumerate(dets) if d["score"] >= cfg.high_score]
+        low = [j for j, d in enumerate(dets) if d["score"] < cfg.high_score]
+        # confirmed tracks get the first pick, then tentative ones
+        order = sorted(range(len(self.tracks)), key=lambda i: -self.tracks[i].hits)
+        pairs = match(self.tracks, order, dets, high, cfg, origin)
+        left_t = [i for i in order if i not in {p[0] for p in pairs}]
+        pairs += match(self.tracks, left_t, dets, low, cfg, origin)
+        matched_t = {p[0] for p in pairs}
+        det_track: dict[int, TrackState] = {}
+        for i, j in pairs:
+            t, d = self.tracks[i], dets[j]
+            update(t, d["_xy"], measurement_cov(d["_xy"], origin, cfg.range_sigma))
+            t.box, t.hits, t.misses, t.cls = d["_box"], t.hits + 1, 0, d["cls"]
+            det_track[j] = t
+        for i, t in enumerate(self.tracks):
+            if i not in matched_t:
+                t.misses += 1
+        self.tracks = [t for t in self.tracks if t.misses <= cfg.max_age]
+        for j, d in enumerate(dets):
+            if j in det_track:
+                continue
+            P = np.diag([1.0, 1.0, 0.0, 0.0])
+            P[:2, :2] = measurement_cov(d["_xy"], origin, cfg.range_sigma)
+            P[2, 2] = P[3, 3] = 10.0**2  # velocity unknown at birth
+            t = TrackState(self.next_id, d["cls"], np.array([*d["_xy"], 0.0, 0.0]), P, d["_box"])
+            self.next_id += 1
+            self.tracks.append(t)
+            det_track[j] = t
+
+        ego_known = ego.get("speed") is not None and ego.get("yaw_rate") is not None
+        out = []
+        for j, d in enumerate(dets):
+            t = det_track[j]
+            o = {k: v for k, v in d.items() if not k.startswith("_")}
+            o["track_id"] = t.id
+            o["center"] = [round(float(t.x[0]), 4), round(float(t.x[1]), 4), o["center"][2]]
+            if t.hits >= cfg.min_hits:
+                v = t.x[2:]
+                speed = float(np.hypot(*v))
+                o["velocity"] = [round(float(v[0]), 4), round(float(v[1]), 4), 0.0]
+                o["speed"] = round(speed, 4)
+                if speed > 2.0:
+                    o["yaw"] = round(float(np.arctan2(v[1], v[0])), 4)
+                if ego_known:
+                    # hysteresis: a moving track must slow well below the threshold to stop
+                    t.moving = speed > (0.6 * cfg.moving_speed if t.moving else cfg.moving_speed)
+                    t.was_moving |= t.moving
+                    o["motion"] = "moving" if t.moving else ("stopped" if t.was_moving else "parked")
+            out.append(o)
+        # objects without a 3D centre pass through untracked
+        out += [o for o in objects if o.get("center") is None or o.get("box") is None]
+        return out
+
+    def state(self) -> dict:
+        return {"tracks": self.tracks, "next_id": self.next_id, "last_time": self.last_time}
+
+    def load(self, s: dict | None) -> None:
+        s = s or {}
+        self.tracks = list(s.get("tracks", []))
+        self.next_id = s.get("next_id", 1)
+        self.last_time = s.get("last_time")
+
+
+class Track(Stage):
+    """Multi-object tracking: Hungarian association, constant-velocity Kalman on the ground."""
+
+    name = "track"
+    Config = TrackConfig
+    requires = ("lift",)
+    stateful = True
+
+    def __init__(self, config: TrackConfig | None = None) -> None:
+        super().__init__(config)
+        self.tracker = Tracker(self.config)
+
+    def process(self, ctx: Context) -> dict:
+        origin = ctx.calib.camera.t[:2]
+        objs = self.tracker.step(ctx.get("objects", []), ctx.frame.timestamp,
+                                   ctx.get("ego") or ctx.frame.ego, origin)
+        return {"objects": objs}
+
+    def state_dict(self) -> dict:
+        return self.tracker.state()
+
+    def load_state(self, state: dict | None) -> None:
+        self.tracker.load(state)
