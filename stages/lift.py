@@ -38,14 +38,6 @@ class LiftConfig(StageConfig):
     sign_height: float = MOUNTING["sign"][0]
 
 
-def surface_to_centre(phi: np.ndarray, length: np.ndarray, width: np.ndarray) -> np.ndarray:
-    """Distance along a horizontal ray at angle ``phi`` (from ego x) from where it enters a
-    road-aligned ``length`` x ``width`` rectangle to the rectangle's centre."""
-    c, s = np.abs(np.cos(phi)), np.abs(np.sin(phi))
-    with np.errstate(divide="ignore"):
-        return np.minimum(np.where(c > 1e-9, length / 2 / c, np.inf), np.where(s > 1e-9, width / 2 / s, np.inf))
-
-
 def near_depth_from_height(box_h: np.ndarray, size: np.ndarray, fy: float, cam_height: float) -> np.ndarray:
     """Depth of a road-aligned box's near face from its 2D box height (pinhole).
 

@@ -32,6 +32,7 @@ class TrackConfig(StageConfig):
     gate_sigma: float = 4.0  # Mahalanobis-like gate on ground distance
     min_iou: float = 0.05  # 2D overlap below which a pair needs a close ground match
     moving_speed: float = 1.0  # m/s: above this a track is moving (with hysteresis below)
+    moving_sigmas: float = 2.0  # ... and above this many standard deviations of its speed
 
 
 @dataclass
@@ -57,14 +58,16 @@ def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return inter / np.maximum(area(a) + area(b) - inter, 1e-9)
 
 
-def measurement_cov(xy: np.ndarray, origin: np.ndarray, rel_sigma: float) -> np.ndarray:
+def measurement_cov(xy: np.ndarray, origin: np.ndarray, rel_sigma: float, confidence: float = 1.0) -> np.ndarray:
     """2x2 covariance of a lifted ground point: long along the viewing ray (range error
-    grows with range), narrow across it."""
+    grows with range), narrow across it, inflated where lifting had little to go on
+    (truncated boxes, objects at the horizon: low ``confidence``)."""
     d = xy - origin
     r = max(float(np.linalg.norm(d)), 1.0)
     u = d / r
-    s_r = 0.2 + rel_sigma * r
-    s_t = 0.1 + 0.005 * r
+    inflate = 1.0 / max(confidence, 0.1)
+    s_r = (0.2 + rel_sigma * r) * inflate
+    s_t = (0.1 + 0.005 * r) * inflate
     R = np.array([[u[0], -u[1]], [u[1], u[0]]])
     return R @ np.diag([s_r**2, s_t**2]) @ R.T
 
@@ -111,7 +114,7 @@ def compatible(a: str, b: str) -> bool:
 
 
 def match(tracks: list[TrackState], idx_t: list[int], dets: list[dict], idx_d: list[int],
-          cfg: TrackConfig, origin: np.ndarray) -> list[tuple[int, int]]:
+          cfg: TrackConfig) -> list[tuple[int, int]]:
     """Optimal assignment of detections ``idx_d`` to tracks ``idx_t``."""
     if not idx_t or not idx_d:
         return []
@@ -125,7 +128,7 @@ def match(tracks: list[TrackState], idx_t: list[int], dets: list[dict], idx_d: l
             d = dets[j]
             if not compatible(t.cls, d["cls"]):
                 continue
-            S = t.P[:2, :2] + measurement_cov(d["_xy"], origin, cfg.range_sigma)
+            S = t.P[:2, :2] + d["_R"]
             r = d["_xy"] - t.x[:2]
             m = float(np.sqrt(r @ np.linalg.solve(S, r)))
             if m > cfg.gate_sigma and iou[a, b] < 0.3:
@@ -160,20 +163,25 @@ class Tracker:
             if o.get("center") is None or o.get("box") is None:
                 continue
             b = o["box"]
-            dets.append(dict(o, _box=np.array([b["x1"], b["y1"], b["x2"], b["y2"]]),
-                             _xy=np.array(o["center"][:2])))
+            xy = np.array(o["center"][:2])
+            dets.append(dict(o, _box=np.array([b["x1"], b["y1"], b["x2"], b["y2"]]), _xy=xy,
+                             _R=measurement_cov(xy, origin, cfg.range_sigma, o.get("confidence", 1.0))))
         high = [j for j, d in enumerate(dets) if d["score"] >= cfg.high_score]
         low = [j for j, d in enumerate(dets) if d["score"] < cfg.high_score]
-        # confirmed tracks get the first pick, then tentative ones
-        order = sorted(range(len(self.tracks)), key=lambda i: -self.tracks[i].hits)
-        pairs = match(self.tracks, order, dets, high, cfg, origin)
-        left_t = [i for i in order if i not in {p[0] for p in pairs}]
-        pairs += match(self.tracks, left_t, dets, low, cfg, origin)
+        # ByteTrack order: tracks seen last frame take the confident detections, then lost
+        # tracks (whose last box is stale) the confident rest, then seen tracks the weak ones
+        active = [i for i, t in enumerate(self.tracks) if t.misses == 0]
+        lost = [i for i, t in enumerate(self.tracks) if t.misses > 0]
+        pairs = match(self.tracks, active, dets, high, cfg)
+        used_d = {p[1] for p in pairs}
+        pairs += match(self.tracks, lost, dets, [j for j in high if j not in used_d], cfg)
+        used_t = {p[0] for p in pairs}
+        pairs += match(self.tracks, [i for i in active if i not in used_t], dets, low, cfg)
         matched_t = {p[0] for p in pairs}
         det_track: dict[int, TrackState] = {}
         for i, j in pairs:
             t, d = self.tracks[i], dets[j]
-            update(t, d["_xy"], measurement_cov(d["_xy"], origin, cfg.range_sigma))
+            update(t, d["_xy"], d["_R"])
             t.box, t.hits, t.misses, t.cls = d["_box"], t.hits + 1, 0, d["cls"]
             det_track[j] = t
         for i, t in enumerate(self.tracks):
@@ -183,8 +191,8 @@ class Tracker:
         for j, d in enumerate(dets):
             if j in det_track:
                 continue
-            P = np.diag([1.0, 1.0, 0.0, 0.0])
-            P[:2, :2] = measurement_cov(d["_xy"], origin, cfg.range_sigma)
+            P = np.zeros((4, 4))
+            P[:2, :2] = d["_R"]
             P[2, 2] = P[3, 3] = 10.0**2  # velocity unknown at birth
             t = TrackState(self.next_id, d["cls"], np.array([*d["_xy"], 0.0, 0.0]), P, d["_box"])
             self.next_id += 1
@@ -206,8 +214,11 @@ class Tracker:
                 if speed > 2.0:
                     o["yaw"] = round(float(np.arctan2(v[1], v[0])), 4)
                 if ego_known:
-                    # hysteresis: a moving track must slow well below the threshold to stop
-                    t.moving = speed > (0.6 * cfg.moving_speed if t.moving else cfg.moving_speed)
+                    # moving needs a speed clearly above the filter's own uncertainty; hysteresis:
+                    # a moving track must slow well below the threshold to count as at rest
+                    sigma = float(np.sqrt(max(np.trace(t.P[2:, 2:]) / 2, 0.0)))
+                    threshold = max(cfg.moving_speed, cfg.moving_sigmas * sigma)
+                    t.moving = speed > (0.6 * threshold if t.moving else threshold)
                     t.was_moving |= t.moving
                     o["motion"] = "moving" if t.moving else ("stopped" if t.was_moving else "parked")
             out.append(o)

@@ -268,7 +268,7 @@ class Runner:
         if not write:
             return True
         image = f.image_path
-        if image is None:  # video: keep the frame beside the scene for the viewers
+        if image is None and f.load_image is not None:  # video: keep the frame for the viewers
             rel = Path("images") / f"{frame_name(i)}.jpg"
             if not (self.out / rel).is_file():
                 write_image(self.out / rel, f.image)

@@ -19,6 +19,7 @@ import numpy as np
 from . import calib as calib_io
 from .calib import Calibration
 from .errors import InputError
+from .kitti import read_oxts
 from .stage import FrameInput
 
 IMAGE_EXTS = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".webp"}
@@ -187,6 +188,32 @@ def _ego_from_oxts(oxts: np.ndarray) -> list[dict | None]:
     return [{"speed": float(r[8]), "yaw_rate": float(r[22]), "source": "gps"} for r in oxts]
 
 
+class TrackingLabelsSource(Source):
+    """A KITTI tracking sequence known only from its labels, calibration and OXTS (no images):
+    for replaying labelled boxes through lifting and tracking."""
+
+    def __init__(self, root: Path, seq: str, width: int = 1242, height: int = 375):
+        oxts = root / "oxts" / f"{seq}.txt"
+        labels = root / "label_02" / f"{seq}.txt"
+        if not labels.is_file():
+            raise InputError(f"no labels for sequence {seq}: {labels}")
+        ego = _ego_from_oxts(read_oxts(oxts)) if oxts.is_file() else None
+        last = max((int(line.split(maxsplit=1)[0]) for line in labels.read_text().splitlines() if line.strip()),
+                   default=-1)
+        n = len(ego) if ego else last + 1
+        cal = calib_io.load(root / "calib" / f"{seq}.txt", width, height)
+        super().__init__(root / "label_02" / f"{seq}.txt", "kitti-tracking-labels", [Path()] * n, cal,
+                         timestamps=[i / 10.0 for i in range(n)], ego=ego)
+
+    def frame(self, i: int) -> FrameInput:
+        f = super().frame(i)
+        f.image_path, f.load_image, f.load_right = None, None, None
+        return f
+
+    def check(self) -> None:
+        """Nothing to decode."""
+
+
 def _frame_ids(files: list[Path]) -> list[int]:
     ids = []
     for f in files:
@@ -236,7 +263,7 @@ def open_tracking(path: Path, calib_file: Path | None) -> Source:
     ego = None
     oxts_file = root / "oxts" / f"{seq}.txt"
     if oxts_file.is_file():
-        oxts = _ego_from_oxts(_read_floats(oxts_file))
+        oxts = _ego_from_oxts(read_oxts(oxts_file))
         ego = [oxts[i] if i < len(oxts) else None for i in ids]
     return Source(path, "kitti-tracking", left, cal, right, timestamps=[i / 10.0 for i in ids], ego=ego)
 

@@ -10,6 +10,7 @@ from types import ModuleType
 
 EVALUATIONS: dict[str, str] = {
     "objects": "twin.eval.objects",
+    "tracking": "twin.eval.tracking",
 }
 """Evaluation name -> module path."""
 

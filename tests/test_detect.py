@@ -1,0 +1,115 @@
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from twin.errors import InputError
+from twin.stages.detect import BoxFiles, Detect, DetectConfig, Detections, frame_key, to_scene
+from twin.stages.detectors.yolo import decode, letterbox, parse_names
+
+from .conftest import data_path
+
+
+def test_to_scene_routes_classes_and_flags_truncation():
+    det = Detections(np.array([[0, 10, 50, 60], [100, 10, 120, 60], [200, 5, 220, 40], [300, 20, 340, 50.0]]),
+                     np.array([0.9, 0.8, 0.7, 0.6]), ["car", "traffic_light", "stop_sign", "person"])
+    s = to_scene(det, 640, 360)
+    assert [o["cls"] for o in s["objects"]] == ["car", "person"]
+    assert s["objects"][0]["truncated"] and not s["objects"][1]["truncated"]
+    assert s["traffic_lights"][0]["box"]["x1"] == 100
+    assert s["signs"][0]["kind"] == "stop"
+
+
+@pytest.mark.parametrize("path,expected", [("/a/b/000123.png", 123), ("/x/frame_7.jpg", 7), (None, 5), ("/a/b/c.png", 5)])
+def test_frame_key(path, expected):
+    assert frame_key(path, 5) == expected
+
+
+def test_jsonl_and_kitti_box_files(tmp_path):
+    jl = tmp_path / "boxes.jsonl"
+    jl.write_text(json.dumps({"frame": 3, "cls": "car", "score": 0.7, "box": [1, 2, 30, 40]}) + "\n\n")
+    files = BoxFiles(jl)
+    assert files.get(3).classes == ["car"] and len(files.get(4)) == 0
+    (tmp_path / "label_2").mkdir()
+    (tmp_path / "label_2" / "000001.txt").write_text(
+        "Car 0.00 0 -1.5 10 20 110 90 1.5 1.6 3.9 1.0 1.6 12.0 -1.5\n"
+        "DontCare -1 -1 -10 1 1 5 5 -1 -1 -1 -1000 -1000 -1000 -10\n"
+        "Pedestrian 0.00 1 0.2 300 40 330 120 1.8 0.6 0.8 -3 1.6 15 0.1\n")
+    kit = BoxFiles(tmp_path / "label_2").get(1)
+    assert kit.classes == ["car", "person"]
+    bad = tmp_path / "bad.jsonl"
+    bad.write_text('{"frame": 1}\n')
+    with pytest.raises(InputError, match="bad.jsonl:1"):
+        BoxFiles(bad).get(1)
+    with pytest.raises(InputError, match="not found"):
+        BoxFiles(tmp_path / "missing.jsonl")
+
+
+def test_yolo_decode_and_letterbox():
+    out = np.zeros((1, 6, 3), np.float32)
+    out[0, :4, 0] = [50, 40, 20, 10]  # cx cy w h
+    out[0, 4:, 0] = [0.1, 0.9]
+    out[0, 4:, 1] = [0.2, 0.1]  # below threshold
+    boxes, scores, ids = decode(out, 0.5)
+    np.testing.assert_allclose(boxes, [[40, 35, 60, 45]])
+    assert ids.tolist() == [1] and scores[0] == pytest.approx(0.9)
+    x, s, (px, py) = letterbox(np.zeros((50, 100, 3), np.uint8), 64, 64)
+    assert x.shape == (1, 3, 64, 64) and s == pytest.approx(0.64) and (px, py) == (0, 16)
+    assert parse_names({"names": "{0: 'person', 1: 'car'}"}) == ["person", "car"]
+
+
+def tiny_yolo(path, boxes_cxcywh, scores):
+    """An ONNX model whose head always outputs the given candidates (for wiring tests)."""
+    onnx = pytest.importorskip("onnx", reason="onnx (test extra) builds the tiny model")
+    from onnx import TensorProto, helper
+
+    head = np.concatenate([np.array(boxes_cxcywh, np.float32).T, np.array(scores, np.float32).T])[None]
+    const = helper.make_tensor("head", TensorProto.FLOAT, head.shape, head.ravel().tolist())
+    nodes = [helper.make_node("ReduceMean", ["images"], ["m"], keepdims=0),
+             helper.make_node("Mul", ["m", "zero"], ["z"]),
+             helper.make_node("Add", ["head", "z"], ["output0"])]
+    graph = helper.make_graph(
+        nodes, "tiny", [helper.make_tensor_value_info("images", TensorProto.FLOAT, [1, 3, 64, 64])],
+        [helper.make_tensor_value_info("output0", TensorProto.FLOAT, list(head.shape))],
+        initializer=[const, helper.make_tensor("zero", TensorProto.FLOAT, [], [0.0])])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)])
+    model.ir_version = 8
+    helper.set_model_props(model, {"names": "{0: 'person', 1: 'car'}"})
+    onnx.save(model, path)
+
+
+def test_user_yolo_model_through_the_stage(tmp_path):
+    from twin.stage import Context, FrameInput
+
+    model = tmp_path / "yolo.onnx"
+    tiny_yolo(model, [[32, 32, 16, 32], [10, 10, 4, 4]], [[0.1, 0.95], [0.8, 0.1]])
+    stage = Detect(DetectConfig(backend="yolo", model=str(model), min_height=0.0))
+    img = np.zeros((128, 128, 3), np.uint8)  # square: one letterboxed pass, scale 2
+    from twin.calib import Calibration
+    from twin.geometry import Camera, Intrinsics
+
+    cal = Calibration(Camera.mounted(Intrinsics(100, 100, 64, 64, 128, 128), 1.5))
+    frag = stage.process(Context(FrameInput(0, 0.0, cal, load_image=lambda: img), None, {}, lambda n, i: None))
+    car = frag["objects"][0]
+    assert car["cls"] == "car" and car["box"] == {"x1": 48.0, "y1": 32.0, "x2": 80.0, "y2": 96.0}
+    assert frag["objects"][1]["cls"] == "person"
+
+
+def test_missing_model_is_one_clear_error(tmp_path):
+    with pytest.raises(InputError, match="needs --set detect.model"):
+        Detect(DetectConfig(backend="yolo"))
+    stage = Detect(DetectConfig(backend="yolo", model=str(tmp_path / "none.onnx")))
+    with pytest.raises(InputError, match="not found"):
+        stage.detect(np.zeros((64, 64, 3), np.uint8))
+
+
+def test_bundled_nanodet_finds_kitti_cars():
+    img_path = data_path("kitti-object", "training", "image_2", "000003.png")
+    stage = Detect()
+    det = stage.detect(cv2.imread(str(img_path)))
+    cars = det.boxes[[c in ("car", "truck", "bus") for c in det.classes]]
+    # the labelled car of this frame: 614 182 727 285
+    from twin.stages.track import box_iou
+
+    assert box_iou(cars, np.array([[614.2, 181.8, 727.3, 284.8]])).max() > 0.7

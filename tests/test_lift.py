@@ -1,0 +1,90 @@
+import numpy as np
+import pytest
+
+from twin.geometry import Camera, Intrinsics
+from twin.stages.lift import SIZE_PRIORS, lift_ground, lift_mounted, near_depth_from_height
+
+K = Intrinsics(fx=721.0, fy=707.0, cx=611.5, cy=178.25, width=1242, height=375)
+
+
+def box_of(cam: Camera, centre_xy, size, yaw=0.0):
+    """2D box of a road-aligned 3D box standing on the ground (projected corners)."""
+    l, w, h = size
+    c, s = np.cos(yaw), np.sin(yaw)
+    corners = []
+    for dx in (-l / 2, l / 2):
+        for dy in (-w / 2, w / 2):
+            for z in (0.0, h):
+                corners.append([centre_xy[0] + c * dx - s * dy, centre_xy[1] + s * dx + c * dy, z])
+    uv, front = cam.project_ego(np.array(corners))
+    assert front.all()
+    return np.array([uv[:, 0].min(), uv[:, 1].min(), uv[:, 0].max(), uv[:, 1].max()])
+
+
+@pytest.mark.parametrize("pitch", [0.0, 0.02])
+@pytest.mark.parametrize("xy", [(8.0, 0.0), (15.0, 3.5), (25.0, -3.5), (40.0, 0.5), (12.0, -7.0)])
+def test_lift_recovers_centre_of_projected_box(pitch, xy):
+    cam = Camera.mounted(K, 1.65, pitch=pitch)
+    size = SIZE_PRIORS["car"]
+    box = box_of(cam, xy, size)
+    res = lift_ground(cam, box[None], np.array([size]), np.array([False]))
+    centre = res["center"][0]
+    rng = np.hypot(*xy)
+    # exact size prior and flat ground: the fit is close to exact
+    assert np.hypot(centre[0] - xy[0], centre[1] - xy[1]) < 0.02 * rng + 0.05
+    assert centre[2] == pytest.approx(size[2] / 2, rel=0.05)
+    assert res["confidence"][0] > 0.3
+
+
+@pytest.mark.parametrize("pitch_error", [0.0, 0.01])
+def test_far_objects_lean_on_the_height_cue(pitch_error):
+    truth = Camera.mounted(K, 1.65, pitch=pitch_error)  # the road tilts against the calibration
+    cam = Camera.mounted(K, 1.65)
+    size = SIZE_PRIORS["car"]
+    box = box_of(truth, (90.0, 0.0), size)
+    res = lift_ground(cam, box[None], np.array([size]), np.array([False]))
+    assert res["center"][0][0] == pytest.approx(90.0, rel=0.1)
+    assert res["confidence"][0] < 0.7
+
+
+def test_truncated_side_uses_the_visible_edge():
+    cam = Camera.mounted(K, 1.65)
+    size = SIZE_PRIORS["car"]
+    box = box_of(cam, (6.0, -4.0), size)
+    assert box[2] > K.width  # the car leaves the image on the right
+    box[2] = K.width - 1.0
+    res = lift_ground(cam, box[None], np.array([size]), np.array([True]))
+    assert np.hypot(res["center"][0][0] - 6.0, res["center"][0][1] + 4.0) < 0.4
+    full = lift_ground(cam, box_of(cam, (6.0, 0.0), size)[None], np.array([size]), np.array([False]))
+    assert res["confidence"][0] < full["confidence"][0]
+
+
+def test_near_depth_from_height_inverts_projection():
+    cam = Camera.mounted(K, 1.65)
+    for size in (SIZE_PRIORS["car"], SIZE_PRIORS["bus"]):
+        box = box_of(cam, (20.0, 0.0), size)
+        z = near_depth_from_height(np.array([box[3] - box[1]]), np.array([size]), K.fy, 1.65)
+        assert z[0] == pytest.approx(20.0 - size[0] / 2, rel=0.01)
+
+
+def test_mounted_lights_and_signs():
+    cam = Camera.mounted(K, 1.65)
+    light = np.array([[30.0, 2.0, 5.0]])
+    uv, _ = cam.project_ego(light)
+    half = K.fy * 0.5 / 30.0  # a 1 m housing
+    box = np.array([[uv[0, 0] - 6, uv[0, 1] - half, uv[0, 0] + 6, uv[0, 1] + half]])
+    pos, conf = lift_mounted(cam, box, 5.0, 1.0)
+    np.testing.assert_allclose(pos[0], light[0], atol=0.05)
+    # mounted at the camera height: the plane is useless, the size cue takes over
+    level = np.array([[25.0, -3.0, 1.65]])
+    uv, _ = cam.project_ego(level)
+    h = K.fy * 0.75 / 25.0
+    box = np.array([[uv[0, 0] - 5, uv[0, 1] - h / 2, uv[0, 0] + 5, uv[0, 1] + h / 2]])
+    pos, conf = lift_mounted(cam, box, 1.65, 0.75)
+    assert pos[0][0] == pytest.approx(25.0, rel=0.05) and conf[0] < 0.5
+
+
+def test_empty_inputs():
+    cam = Camera.mounted(K, 1.65)
+    assert lift_ground(cam, np.zeros((0, 4)), np.zeros((0, 3)), np.zeros(0, bool))["center"].shape == (0, 3)
+    assert lift_mounted(cam, np.zeros((0, 4)), 5.0, 1.0)[0].shape == (0, 3)
