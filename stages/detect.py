@@ -32,6 +32,8 @@ class DetectConfig(StageConfig):
     score_threshold: float = 0.35
     iou: float = 0.5
     keep_other: bool = False  # keep COCO classes outside the twin's (as cls "other")
+    tile_overlap: float = 0.2  # nanodet: overlap of the square tiles that cover wide frames
+    full_frame: bool = False  # nanodet: one more squashed pass over the whole frame (large objects)
     min_height: float = 8.0  # px; smaller boxes are noise at any range that matters
 
 
@@ -151,7 +153,8 @@ class Detect(Stage):
                 if c.backend == "nanodet":
                     from .detectors.nanodet import DEFAULT_MODEL, NanoDet
 
-                    self._net = NanoDet(c.model or DEFAULT_MODEL)
+                    self._net = NanoDet(c.model or DEFAULT_MODEL, tile_overlap=c.tile_overlap,
+                                        full_frame=c.full_frame)
                 else:
                     from .detectors.yolo import YoloOnnx
 
