@@ -18,6 +18,8 @@ from twin.errors import InputError
 from twin.kitti import KITTI_TO_TWIN, read_object_labels, read_tracking_labels
 from twin.stage import Context, Stage, StageConfig
 
+from .draw import draw_boxes
+
 # COCO name -> twin class; every other COCO class becomes "other"
 COCO_TO_TWIN = {"person": "person", "bicycle": "bicycle", "car": "car", "motorcycle": "motorcycle",
                 "bus": "bus", "truck": "truck", "traffic light": "traffic_light", "stop sign": "stop_sign"}
@@ -33,7 +35,7 @@ class DetectConfig(StageConfig):
     iou: float = 0.5
     keep_other: bool = False  # keep COCO classes outside the twin's (as cls "other")
     tile_overlap: float = 0.2  # nanodet: overlap of the square tiles that cover wide frames
-    full_frame: bool = False  # nanodet: one more squashed pass over the whole frame (large objects)
+    full_frame: bool = True  # nanodet: one more squashed pass over the whole frame (large near objects)
     min_height: float = 8.0  # px; smaller boxes are noise at any range that matters
 
 
@@ -181,20 +183,10 @@ class Detect(Stage):
         h = det.boxes[:, 3] - det.boxes[:, 1]
         keep = (h >= c.min_height) & np.array([c.keep_other or x != "other" for x in det.classes], bool)
         det = Detections(det.boxes[keep], det.scores[keep], [x for x, m in zip(det.classes, keep) if m])
-        if self._files is None and ctx.frame.load_image is not None:
-            ctx.debug("boxes", draw(ctx.frame.image, det))
-        return to_scene(det, k.width, k.height)
-
-
-def draw(image: np.ndarray, det: Detections) -> np.ndarray:
-    import cv2
-
-    from twin.palette import class_color
-
-    out = image.copy()
-    for (x1, y1, x2, y2), s, c in zip(det.boxes.astype(int).tolist(), det.scores.tolist(), det.classes):
-        color = class_color(c)
-        cv2.rectangle(out, (x1, y1), (x2, y2), color, 2)
-        cv2.putText(out, f"{c} {s:.2f}", (x1, max(y1 - 4, 10)), cv2.FONT_HERSHEY_SIMPLEX, 0.4, color, 1,
-                    cv2.LINE_AA)
-    return out
+        scene = to_scene(det, k.width, k.height)
+        if ctx.frame.load_image is not None:
+            everything = scene["objects"] + [dict(x, cls="traffic_light") for x in scene["traffic_lights"]] + \
+                [dict(x, cls="stop_sign") for x in scene["signs"]]
+            ctx.debug("boxes", lambda: draw_boxes(ctx.frame.image, everything,
+                                                  lambda o: f"{o['cls']} {o['score']:.2f}"))
+        return scene

@@ -18,6 +18,8 @@ import numpy as np
 from twin.geometry import Camera
 from twin.stage import Context, Stage, StageConfig
 
+from .draw import bev_view, draw_boxes
+
 # length, width, height (m): KITTI class means where KITTI has the class
 SIZE_PRIORS: dict[str, tuple[float, float, float]] = {
     "car": (3.9, 1.6, 1.53), "truck": (7.5, 2.5, 3.2), "bus": (11.0, 2.6, 3.2),
@@ -174,4 +176,8 @@ class Lift(Stage):
             for x, p in zip(items, pos):
                 x["position"] = _vec(p)
             out[key] = items
+        if ctx.frame.load_image is not None:
+            rng = lambda o: f"{o['cls']} {np.hypot(*o['center'][:2]):.1f} m" if o.get("center") else o["cls"]  # noqa: E731
+            ctx.debug("bottom_points", lambda: draw_boxes(ctx.frame.image, objects, rng, bottom_points=True))
+        ctx.debug("bev", lambda: bev_view(objects, label=lambda o: o["cls"]))
         return out

@@ -19,6 +19,8 @@ from scipy.optimize import linear_sum_assignment
 
 from twin.stage import Context, Stage, StageConfig
 
+from .draw import bev_view, draw_boxes
+
 VEHICLES = {"car", "truck", "bus"}
 
 
@@ -236,6 +238,11 @@ class Tracker:
         self.last_time = s.get("last_time")
 
 
+def track_label(o: dict) -> str:
+    speed = f" {o['speed'] * 3.6:.0f} km/h" if o.get("speed") is not None else ""
+    return f"#{o['track_id']} {o['cls']}{speed}"
+
+
 class Track(Stage):
     """Multi-object tracking: Hungarian association, constant-velocity Kalman on the ground."""
 
@@ -252,6 +259,10 @@ class Track(Stage):
         origin = ctx.calib.camera.t[:2]
         objs = self.tracker.step(ctx.get("objects", []), ctx.frame.timestamp,
                                    ctx.get("ego") or ctx.frame.ego, origin)
+        ids = [o for o in objs if o.get("track_id") is not None]
+        if ctx.frame.load_image is not None:
+            ctx.debug("ids", lambda: draw_boxes(ctx.frame.image, ids, track_label))
+        ctx.debug("bev", lambda: bev_view(ids, label=lambda o: f"#{o['track_id']}"))
         return {"objects": objs}
 
     def state_dict(self) -> dict:

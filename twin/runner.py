@@ -203,11 +203,11 @@ class Runner:
         self._state_at[stage.name] = i - 1
 
     def _debug_sink(self, stage: Stage, i: int, frag_debug: dict[str, str]):
-        def sink(name: str, image: np.ndarray) -> None:
+        def sink(name: str, image) -> None:
             if not self.debug:
                 return
             rel = Path("debug") / stage.name / name / f"{frame_name(i)}.png"
-            write_image(self.out / rel, image)
+            write_image(self.out / rel, image() if callable(image) else image)
             frag_debug[f"{stage.name}/{name}"] = rel.as_posix()
         return sink
 

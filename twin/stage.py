@@ -60,7 +60,9 @@ class Context:
     frame: FrameInput
     previous: FrameInput | None
     outputs: dict[str, dict]  # fragments of the stages already run on this frame
-    debug: Callable[[str, np.ndarray], None]  # debug(name, image): saved when debug is on
+    # debug(name, image): saved when the run has debug on; pass a function returning the
+    # image to skip drawing it otherwise
+    debug: Callable[[str, np.ndarray | Callable[[], np.ndarray]], None]
 
     @property
     def calib(self) -> Calibration:
