@@ -8,6 +8,8 @@ from twin.stage import Stage
 
 from .detect import Detect
 from .lift import Lift
+from .stereo import Stereo
 from .track import Track
 
 STAGES: dict[str, type[Stage]] = {s.name: s for s in (Detect, Lift, Track)}
+STAGES[Stereo.name] = Stereo

@@ -26,6 +26,9 @@ SIZE_PRIORS: dict[str, tuple[float, float, float]] = {
     "motorcycle": (2.0, 0.8, 1.5), "bicycle": (1.76, 0.6, 1.74), "person": (0.8, 0.6, 1.75),
     "cone": (0.3, 0.3, 0.7), "other": (1.0, 1.0, 1.0), "unknown": (1.0, 1.0, 1.0),
 }
+# relative spread of real heights within a class (trucks run from vans to box trucks)
+HEIGHT_SIGMA: dict[str, float] = {"car": 0.08, "truck": 0.25, "bus": 0.1, "motorcycle": 0.15, "bicycle": 0.1,
+                                  "person": 0.1, "cone": 0.1, "other": 0.4, "unknown": 0.4}
 # centre height above the road (m) and the real height of the part seen (m)
 MOUNTING = {"traffic_light": (5.0, 1.0), "sign": (2.2, 0.75)}
 
@@ -34,10 +37,13 @@ MOUNTING = {"traffic_light": (5.0, 1.0), "sign": (2.2, 0.75)}
 class LiftConfig(StageConfig):
     horizon_margin: float = 4.0  # px below the horizon where ground projection starts to count
     pitch_sigma: float = 0.015  # rad, road pitch relative to the calibrated plane (1-sigma)
-    height_sigma: float = 0.08  # relative spread of real object heights within a class
     refine_size: bool = True  # scale the class prior's height/width from the box at its range
     light_height: float = MOUNTING["traffic_light"][0]
     sign_height: float = MOUNTING["sign"][0]
+
+
+def height_sigmas(classes: list[str]) -> np.ndarray:
+    return np.array([HEIGHT_SIGMA.get(c, HEIGHT_SIGMA["other"]) for c in classes])
 
 
 def near_depth_from_height(box_h: np.ndarray, size: np.ndarray, fy: float, cam_height: float) -> np.ndarray:
@@ -59,15 +65,18 @@ def near_depth_from_height(box_h: np.ndarray, size: np.ndarray, fy: float, cam_h
 
 def lift_ground(camera: Camera, boxes: np.ndarray, sizes: np.ndarray, truncated: np.ndarray,
                 horizon_margin: float = 4.0, refine_size: bool = True, pitch_sigma: float = 0.015,
-                height_sigma: float = 0.08, border: float = 2.0) -> dict[str, np.ndarray]:
-    """3D centres ``(N, 3)``, sizes ``(N, 3)`` and confidences ``(N,)`` of road objects.
+                height_sigma: float | np.ndarray = 0.08, border: float = 2.0, extra_z: np.ndarray | None = None,
+                extra_sigma: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """3D centres ``(N, 3)``, sizes ``(N, 3)``, confidences ``(N,)`` and the camera depth
+    of the near face ``near_depth (N,)`` of road objects.
 
     Each object is a box of its class size aligned with the road. The depth of its near
     face comes from two cues fused by their expected errors: the bottom edge on the ground
     plane (a road-pitch error ``pitch_sigma`` rad moves it by about ``Z²·σ/h``) and the box
     height against the class height (relative error ``height_sigma``). A box cut by the
     image bottom or sitting at the horizon has no ground cue; one cut at the top no height
-    cue. The lateral position comes from the box's left and right edges, which are the
+    cue. ``extra_z`` / ``extra_sigma`` add a measured near-face depth (e.g. stereo; NaN
+    where missing) to the fusion. The lateral position comes from the box's left and right edges, which are the
     box's outermost corners (near or far, depending on the side), using only edges not cut
     by the image border. The centre is then half a length beyond the near face.
     """
@@ -76,7 +85,8 @@ def lift_ground(camera: Camera, boxes: np.ndarray, sizes: np.ndarray, truncated:
     truncated = np.asarray(truncated, bool).reshape(-1)
     n = len(boxes)
     if n == 0:
-        return {"center": np.zeros((0, 3)), "size": np.zeros((0, 3)), "confidence": np.zeros(0)}
+        return {"center": np.zeros((0, 3)), "size": np.zeros((0, 3)), "confidence": np.zeros(0),
+                "near_depth": np.zeros(0)}
     k = camera.intrinsics
     hc = camera.height
     x1, y1, x2, y2 = boxes.T
@@ -93,7 +103,12 @@ def lift_ground(camera: Camera, boxes: np.ndarray, sizes: np.ndarray, truncated:
     var_h = (height_sigma * z_h) ** 2
     w_g = np.where(use_ground, 1.0 / np.maximum(var_g, 1e-9), 0.0)
     w_h = np.where(use_height | ~use_ground, 1.0 / var_h, 0.0)
-    z_near = (np.where(use_ground, z_g, 0.0) * w_g + z_h * w_h) / (w_g + w_h)
+    z_sum, w_sum = np.where(use_ground, z_g, 0.0) * w_g + z_h * w_h, w_g + w_h
+    if extra_z is not None:
+        ok = np.isfinite(extra_z) & np.isfinite(extra_sigma) & (np.nan_to_num(extra_sigma) > 0)
+        w_x = np.where(ok, 1.0 / np.where(ok, extra_sigma, 1.0) ** 2, 0.0)
+        z_sum, w_sum = z_sum + np.where(ok, extra_z, 0.0) * w_x, w_sum + w_x
+    z_near = z_sum / w_sum
 
     length, width = sizes[:, 0], sizes[:, 1]
     # tangent of the viewing angle of each box edge (undistorted), then the lateral position
@@ -119,9 +134,9 @@ def lift_ground(camera: Camera, boxes: np.ndarray, sizes: np.ndarray, truncated:
         sizes[:, 2] = np.where(use_ground & use_height,
                                np.clip(h_obs, 0.75 * sizes[:, 2], 1.35 * sizes[:, 2]), sizes[:, 2])
     centre = np.column_stack((foot[:, :2], sizes[:, 2] / 2))
-    rel_sigma = 1.0 / np.sqrt(w_g + w_h) / z_near
+    rel_sigma = 1.0 / np.sqrt(w_sum) / z_near
     conf = np.clip(1.0 - rel_sigma / 0.25, 0.05, 1.0) * np.where(truncated, 0.6, 1.0)
-    return {"center": centre, "size": sizes, "confidence": conf}
+    return {"center": centre, "size": sizes, "confidence": conf, "near_depth": z_near}
 
 
 def lift_mounted(camera: Camera, boxes: np.ndarray, mount_height: float, part_height: float) -> tuple[np.ndarray, np.ndarray]:
@@ -164,7 +179,7 @@ class Lift(Stage):
         sizes = np.array([SIZE_PRIORS.get(o["cls"], SIZE_PRIORS["other"]) for o in lifted]).reshape(-1, 3)
         trunc = np.array([bool(o.get("truncated")) for o in lifted], bool)
         res = lift_ground(cam, boxes, sizes, trunc, c.horizon_margin, c.refine_size, c.pitch_sigma,
-                          c.height_sigma)
+                          height_sigmas([o["cls"] for o in lifted]))
         for o, ctr, sz, conf in zip(lifted, res["center"], res["size"], res["confidence"]):
             o.update(center=_vec(ctr), size=_vec(sz), yaw=0.0, confidence=round(float(conf), 3))
         out = {"objects": objects}

@@ -249,6 +249,7 @@ class Track(Stage):
     name = "track"
     Config = TrackConfig
     requires = ("lift",)
+    after = ("stereo",)  # track stereo-refined positions when stereo runs
     stateful = True
 
     def __init__(self, config: TrackConfig | None = None) -> None:

@@ -7,6 +7,7 @@ Run folder::
     RUN_DIR/stages/STAGE/NNNNNN.json    each stage's fragment of that frame
     RUN_DIR/state/NNNNNN.pkl            state of stateful stages after the frame (resume)
     RUN_DIR/debug/STAGE/NAME/NNNNNN.png debug images (with debug on)
+    RUN_DIR/files/STAGE/NAME/NNNNNN.*   side files for the viewers (e.g. stereo point clouds)
     RUN_DIR/images/NNNNNN.jpg           frames of video sources (image sources are referenced)
 
 Every file is written atomically. A run resumes where it stopped: finished frames are
@@ -58,6 +59,9 @@ def order_stages(stages: list[Stage]) -> list[Stage]:
             if r not in by_name:
                 raise InputError(f"stage '{s.name}' requires stage '{r}', which is not selected")
             visit(by_name[r])
+        for r in s.after:
+            if r in by_name:
+                visit(by_name[r])
         visiting.discard(s.name)
         done.append(s)
 
@@ -86,14 +90,15 @@ def base_frame(f: FrameInput, image: str | None) -> dict:
 
 def merge(base: dict, fragments: dict[str, dict]) -> Frame:
     scene = dict(base)
-    debug: dict[str, str] = {}
+    listed: dict[str, dict[str, str]] = {"debug": {}, "files": {}}  # merged across stages
     for frag in fragments.values():
         for key, value in frag.items():
-            if key == "debug":
-                debug.update(value)
+            if key in listed:
+                listed[key].update(value)
             else:
                 scene[key] = value
-    scene["debug"] = dict(sorted(debug.items()))
+    for key, value in listed.items():
+        scene[key] = dict(sorted(value.items()))
     scene["stages"] = list(fragments)
     return Frame.model_validate(scene)
 
@@ -156,7 +161,7 @@ class Runner:
                 if not self.force:
                     raise InputError(f"{self.out} holds a run with another source or configuration; "
                                      "pass --force to replace it or choose another --out")
-                for sub in ("frames", "stages", "state", "debug", "images"):
+                for sub in ("frames", "stages", "state", "debug", "files", "images"):
                     shutil.rmtree(self.out / sub, ignore_errors=True)
         elif self.out.is_dir() and any(self.out.iterdir()) and not self.force:
             raise InputError(f"{self.out} is not empty and holds no twin run; choose another --out or pass --force")
@@ -211,10 +216,19 @@ class Runner:
             frag_debug[f"{stage.name}/{name}"] = rel.as_posix()
         return sink
 
+    def _file_sink(self, stage: Stage, i: int, frag_files: dict[str, str]):
+        def sink(name: str, suffix: str, data: bytes) -> None:
+            rel = Path("files") / stage.name / name / f"{frame_name(i)}{suffix}"
+            atomic_write_bytes(self.out / rel, data)
+            frag_files[f"{stage.name}/{name}"] = rel.as_posix()
+        return sink
+
     def _run_stage(self, stage: Stage, f: FrameInput, prev: FrameInput | None,
                    outputs: dict[str, dict]) -> dict:
         frag_debug: dict[str, str] = {}
-        ctx = Context(f, prev, outputs, self._debug_sink(stage, f.index, frag_debug))
+        frag_files: dict[str, str] = {}
+        ctx = Context(f, prev, outputs, self._debug_sink(stage, f.index, frag_debug),
+                      self._file_sink(stage, f.index, frag_files))
         t0 = time.perf_counter()
         try:
             frag = stage.process(ctx)
@@ -230,6 +244,8 @@ class Runner:
         frag = dict(frag)
         if frag_debug:
             frag["debug"] = frag_debug
+        if frag_files:
+            frag["files"] = frag_files
         return frag
 
     def _process(self, i: int, advance: set[str] | None = None, write: bool = True) -> bool:

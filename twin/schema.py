@@ -148,6 +148,9 @@ class Frame(Model):
     signs: list[Sign] = Field(default_factory=list)
     events: list[Event] = Field(default_factory=list)
     debug: dict[str, str] = Field(default_factory=dict, description="debug image name -> path relative to the run folder")
+    files: dict[str, str] = Field(default_factory=dict, description="side file name -> path relative to the run "
+                                  "folder; 'stereo/points': binary PLY point cloud (x y z float32 in the ego "
+                                  "frame, m; red green blue uint8)")
     stages: list[str] = Field(default_factory=list, description="stages that produced this frame")
 
 

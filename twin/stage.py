@@ -63,6 +63,9 @@ class Context:
     # debug(name, image): saved when the run has debug on; pass a function returning the
     # image to skip drawing it otherwise
     debug: Callable[[str, np.ndarray | Callable[[], np.ndarray]], None]
+    # save(name, suffix, data): a per-frame side file for the viewers (e.g. a point cloud),
+    # listed in the frame's ``files``
+    save: Callable[[str, str, bytes], None] = lambda name, suffix, data: None
 
     @property
     def calib(self) -> Calibration:
@@ -84,7 +87,8 @@ class StageConfig:
 class Stage:
     name: ClassVar[str]
     Config: ClassVar[type[StageConfig]] = StageConfig
-    requires: ClassVar[tuple[str, ...]] = ()
+    requires: ClassVar[tuple[str, ...]] = ()  # stages that must run first (added when missing)
+    after: ClassVar[tuple[str, ...]] = ()  # stages that run first when they are selected
     needs_right: ClassVar[bool] = False
     needs_previous: ClassVar[bool] = False
     stateful: ClassVar[bool] = False

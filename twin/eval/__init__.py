@@ -10,6 +10,8 @@ from types import ModuleType
 
 EVALUATIONS: dict[str, str] = {
     "objects": "twin.eval.objects",
+    "stereo": "twin.eval.stereo",
+    "depth": "twin.eval.depth",
     "tracking": "twin.eval.tracking",
 }
 """Evaluation name -> module path."""

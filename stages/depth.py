@@ -1,0 +1,349 @@
+"""Object depth from a depth map, range fusion and vehicle yaw from bird's-eye points.
+
+Pure functions, no stage: the stereo stage, the lifting stage and ``twin eval depth`` use
+them.
+
+- **robust box depth** (road-sign paper, "improved centroid depth filtering"): sample
+  pixels inside the box (never outside it), drop invalid or non-positive depths, sort,
+  average the middle part. Compared in ``twin eval depth`` with the plain centre pixel
+  and the box median.
+- **fusion** of the stereo depth with the ground-plane range by their expected errors:
+  stereo ``σZ = Z²·σd / (f·B)`` (grows with Z²), ground plane
+  ``σZ = Z²/h · sqrt(σpitch² + (σv/fy)²)`` (grows with pitch error and range).
+- **yaw** of a vehicle from its stereo points seen from above: a rectangle / L-shape fit
+  (search over angles with the closeness criterion of Zhang et al., "Efficient L-shape
+  fitting for vehicle detection using laser scanners", IV 2017), else from the direction
+  of motion, else aligned with the ego lane.
+
+Convention (see :mod:`twin.geometry`): boxes are ``(x1, y1, x2, y2)`` pixels and a pixel
+``(u, v)`` is inside when ``x1 <= u <= x2`` and ``y1 <= v <= y2`` (integer coordinates
+are pixel centres); depth maps hold camera-frame ``Z`` in metres, NaN / inf / ``<= 0``
+where unknown; bird's-eye points are ego ``(x, y)`` metres; yaw is about ego z, 0 =
+facing +x.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from twin.geometry import Camera
+
+DEFAULT_SAMPLES = 256
+DEFAULT_KEEP = 0.5
+
+
+def box_pixel_range(box, shape: tuple[int, ...]) -> tuple[int, int, int, int] | None:
+    """Integer pixel ranges ``(u0, v0, u1, v1)`` (end exclusive) of the pixels inside
+    ``box`` and the image of ``shape``; None when none is."""
+    x1, y1, x2, y2 = (float(b) for b in box)
+    h, w = shape[:2]
+    u0, v0 = max(math.ceil(x1), 0), max(math.ceil(y1), 0)
+    u1, v1 = min(math.floor(x2), w - 1) + 1, min(math.floor(y2), h - 1) + 1
+    if u1 <= u0 or v1 <= v0:
+        return None
+    return u0, v0, u1, v1
+
+
+def sample_box(depth: np.ndarray, box, n: int = DEFAULT_SAMPLES,
+               rng: np.random.Generator | int | None = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Up to ``n`` random pixels ``(u, v, z)`` inside ``box`` with a valid depth.
+
+    Invalid pixels (NaN, inf, ``<= 0``) are dropped before drawing, so a box with at
+    least ``n`` valid pixels always yields ``n`` samples; one with fewer yields them all.
+    ``rng`` is a generator or a seed (the default seed 0 makes results reproducible).
+    """
+    r = box_pixel_range(box, depth.shape)
+    empty = np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.float64)
+    if r is None:
+        return empty
+    u0, v0, u1, v1 = r
+    patch = np.asarray(depth[v0:v1, u0:u1], dtype=np.float64)
+    flat = np.flatnonzero(np.isfinite(patch) & (patch > 0))
+    if flat.size == 0:
+        return empty
+    if flat.size > n:
+        gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+        flat = np.sort(gen.choice(flat, size=n, replace=False))
+    vv, uu = np.divmod(flat, patch.shape[1])
+    return uu + u0, vv + v0, patch.ravel()[flat]
+
+
+def middle_mask(values: np.ndarray, keep_fraction: float = DEFAULT_KEEP) -> np.ndarray:
+    """Which values fall in the middle ``keep_fraction`` by rank (as many dropped at each end)."""
+    if not 0 < keep_fraction <= 1:
+        raise ValueError(f"keep_fraction must be in (0, 1], got {keep_fraction}")
+    z = np.asarray(values, dtype=np.float64).ravel()
+    drop = int(z.size * (1.0 - keep_fraction) / 2.0)
+    rank = np.empty(z.size, np.int64)
+    rank[np.argsort(z, kind="stable")] = np.arange(z.size)
+    return (rank >= drop) & (rank < z.size - drop)
+
+
+def middle_mean(values: np.ndarray, keep_fraction: float = DEFAULT_KEEP) -> float:
+    """Mean of the middle ``keep_fraction`` of the sorted values (NaN when empty)."""
+    z = np.asarray(values, dtype=np.float64).ravel()
+    keep = middle_mask(z, keep_fraction)
+    return float(z[keep].mean()) if keep.any() else float("nan")
+
+
+def robust_box_depth(depth: np.ndarray, box, n: int = DEFAULT_SAMPLES,
+                     keep_fraction: float = DEFAULT_KEEP,
+                     rng: np.random.Generator | int | None = 0) -> float:
+    """The road-sign paper's box depth: ``n`` random valid pixels inside the box, sorted,
+    the middle ``keep_fraction`` averaged. NaN when the box has no valid pixel."""
+    return middle_mean(sample_box(depth, box, n, rng)[2], keep_fraction)
+
+
+def surface_depth(depth: np.ndarray, box, n: int = DEFAULT_SAMPLES, keep_fraction: float = DEFAULT_KEEP,
+                  min_share: float = 0.2, gap: float = 0.08,
+                  rng: np.random.Generator | int | None = 0) -> float:
+    """Depth of the nearest surface that fills at least ``min_share`` of a box: the sorted
+    samples split where consecutive depths jump by more than ``gap`` (relative), the first
+    large enough group's middle ``keep_fraction`` averaged. Unlike :func:`robust_box_depth`
+    it is not pulled away by background that a loose box takes in (a car's box reaching up
+    to the bus behind it). NaN when the box has no valid pixel."""
+    z = np.sort(sample_box(depth, box, n, rng)[2])
+    if z.size == 0:
+        return float("nan")
+    cuts = np.flatnonzero(np.diff(z) > gap * z[:-1]) + 1
+    for group in np.split(z, cuts):
+        if group.size >= min_share * z.size:
+            return middle_mean(group, keep_fraction)
+    return middle_mean(z, keep_fraction)
+
+
+def center_depth(depth: np.ndarray, box) -> float:
+    """Depth at the box's centre pixel (NaN when that pixel is invalid or outside)."""
+    x1, y1, x2, y2 = (float(b) for b in box)
+    u, v = int(round((x1 + x2) / 2)), int(round((y1 + y2) / 2))
+    h, w = depth.shape[:2]
+    if not (0 <= u < w and 0 <= v < h):
+        return float("nan")
+    z = float(depth[v, u])
+    return z if math.isfinite(z) and z > 0 else float("nan")
+
+
+def median_box_depth(depth: np.ndarray, box) -> float:
+    """Median of every valid depth inside the box (NaN when none)."""
+    r = box_pixel_range(box, depth.shape)
+    if r is None:
+        return float("nan")
+    u0, v0, u1, v1 = r
+    patch = np.asarray(depth[v0:v1, u0:u1], dtype=np.float64)
+    z = patch[np.isfinite(patch) & (patch > 0)]
+    return float(np.median(z)) if z.size else float("nan")
+
+
+def draw_box_samples(image: np.ndarray, box, u: np.ndarray, v: np.ndarray, z: np.ndarray,
+                     keep_fraction: float = DEFAULT_KEEP) -> np.ndarray:
+    """Debug image: the box (white), its samples kept for the average (green) and those
+    dropped as too near or too far (red), and the estimate written above the box."""
+    import cv2
+
+    out = image.copy() if image.ndim == 3 else cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+    x1, y1, x2, y2 = (int(round(float(b))) for b in box)
+    cv2.rectangle(out, (x1, y1), (x2, y2), (255, 255, 255), 1)
+    keep = middle_mask(z, keep_fraction) if len(z) else np.zeros(0, bool)
+    out[v[~keep], u[~keep]] = (0, 0, 255)
+    out[v[keep], u[keep]] = (0, 255, 0)
+    if keep.any():
+        cv2.putText(out, f"{float(np.mean(z[keep])):.2f} m", (x1, max(y1 - 4, 10)),
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1, cv2.LINE_AA)
+    return out
+
+
+# -- expected errors and fusion ------------------------------------------------------------
+
+def stereo_depth_sigma(z, focal: float, baseline: float, disparity_sigma: float = 0.5):
+    """Standard deviation of stereo depth: ``σZ = Z²·σd / (f·B)`` (first order in
+    ``Z = f·B/d``); ``focal`` and ``disparity_sigma`` in the same pixels."""
+    z = np.asarray(z, dtype=np.float64)
+    out = z * z * disparity_sigma / (focal * baseline)
+    return float(out) if out.ndim == 0 else out
+
+
+def ground_range_sigma(z, camera_height: float, pitch_sigma: float = 0.01,
+                       v_sigma: float = 1.0, fy: float = 720.0):
+    """Standard deviation of a ground-plane range ``Z ≈ h / tan(θ)`` (θ: angle of the
+    contact point below the horizon): ``σZ = Z²/h · sqrt(σpitch² + (σv/fy)²)``, from a
+    pitch error ``pitch_sigma`` (rad) and a bottom-edge error ``v_sigma`` (px)."""
+    z = np.asarray(z, dtype=np.float64)
+    out = z * z / camera_height * math.hypot(pitch_sigma, v_sigma / fy)
+    return float(out) if out.ndim == 0 else out
+
+
+def fuse_ranges(stereo_z, stereo_sigma, ground_z, ground_sigma) -> tuple[float, float]:
+    """Inverse-variance fusion of two range estimates: ``(z, sigma)``.
+
+    Either estimate may be missing (None, NaN or a non-positive sigma): the other is
+    returned as it is; with neither, ``(nan, nan)``.
+    """
+    def ok(z, s) -> bool:
+        return z is not None and s is not None and math.isfinite(z) and math.isfinite(s) and s > 0
+
+    a, b = ok(stereo_z, stereo_sigma), ok(ground_z, ground_sigma)
+    if a and b:
+        wa, wb = 1.0 / stereo_sigma ** 2, 1.0 / ground_sigma ** 2
+        return (wa * stereo_z + wb * ground_z) / (wa + wb), math.sqrt(1.0 / (wa + wb))
+    if a:
+        return float(stereo_z), float(stereo_sigma)
+    if b:
+        return float(ground_z), float(ground_sigma)
+    return float("nan"), float("nan")
+
+
+# -- 3D positions ----------------------------------------------------------------------------
+
+def ground_range(camera: Camera, boxes) -> tuple[np.ndarray, np.ndarray]:
+    """Camera-frame depth ``Z`` of the ground point under each box's bottom-edge midpoint
+    (where the object meets the road) and a mask of boxes whose point is on the ground
+    ahead (below the horizon). ``boxes`` ``(N, 4)``."""
+    b = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    bottom = np.column_stack(((b[:, 0] + b[:, 2]) / 2, b[:, 3]))
+    pts, ok = camera.pixel_to_ground(bottom)
+    z = np.full(len(b), np.nan)
+    if ok.any():
+        z[ok] = camera.ego_to_cam(pts[ok])[:, 2]
+    return z, ok & (z > 0)
+
+
+def pixel_point(camera: Camera, u, v, z) -> np.ndarray:
+    """Ego-frame points ``(N, 3)`` of pixels at camera depth ``Z``: ``X = x·Z/f``,
+    ``Y = y·Z/f`` in the camera frame (distortion removed), then the ego frame."""
+    uv = np.column_stack((np.ravel(u), np.ravel(v))).astype(np.float64)
+    rays = camera.pixel_to_ray(uv)
+    p_cam = rays / rays[:, 2:3] * np.ravel(np.asarray(z, dtype=np.float64))[:, None]
+    return camera.cam_to_ego(p_cam)
+
+
+# -- yaw -------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class RectFit:
+    """A rectangle fitted to bird's-eye points: ``yaw`` of its long side in
+    ``[-pi/2, pi/2)`` (a shape alone cannot tell front from back), ``centre`` ego
+    ``(x, y)``, ``size`` (length, width), ``score`` of the criterion."""
+
+    yaw: float
+    centre: tuple[float, float]
+    size: tuple[float, float]
+    score: float
+
+    def corners(self) -> np.ndarray:
+        """The 4 corners ``(4, 2)`` in ego ``(x, y)``, counter-clockwise."""
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        ax, ay = np.array([c, s]), np.array([-s, c])
+        hl, hw = self.size[0] / 2, self.size[1] / 2
+        ctr = np.asarray(self.centre)
+        return np.array([ctr + hl * ax - hw * ay, ctr + hl * ax + hw * ay,
+                         ctr - hl * ax + hw * ay, ctr - hl * ax - hw * ay])
+
+
+def wrap_angle(a):
+    """Angle(s) wrapped to ``[-pi, pi)``."""
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+def fit_yaw_lshape(points_xy, angle_step: float = math.radians(1.0), d0: float = 0.2,
+                   min_size: tuple[float, float] = (0.0, 0.0),
+                   viewpoint: tuple[float, float] = (0.0, 0.0)
+                   ) -> tuple[float, tuple[float, float], tuple[float, float]]:
+    """Yaw, centre and size of a rectangle fitted to bird's-eye points (see :func:`fit_rectangle`)."""
+    f = fit_rectangle(points_xy, angle_step, d0, min_size, viewpoint)
+    return f.yaw, f.centre, f.size
+
+
+def fit_rectangle(points_xy, angle_step: float = math.radians(1.0), d0: float = 0.2,
+                  min_size: tuple[float, float] = (0.0, 0.0),
+                  viewpoint: tuple[float, float] = (0.0, 0.0)) -> RectFit:
+    """Search-based rectangle / L-shape fit (closeness criterion), all angles at once.
+
+    For each candidate angle θ in ``[0, π/2)`` the points are projected on the two axes;
+    each point's distance to the nearer rectangle edge is ``d``; the score is
+    ``Σ 1 / (d + d0)`` (``d0`` in metres: about the points' noise, stereo points being
+    noisier than LiDAR's 1 cm; added rather than clipped as in the paper so that a thin,
+    noisy set of points still prefers the angle its edges run along). The best θ gives
+    the rectangle spanned by the points.
+    A side shorter than ``min_size`` (length, width) is extended away from
+    ``viewpoint`` (the camera sees only the near sides of an object).
+    """
+    p = np.asarray(points_xy, dtype=np.float64).reshape(-1, 2)
+    if len(p) < 3:
+        raise ValueError(f"need at least 3 points to fit a rectangle, got {len(p)}")
+    theta = np.arange(0.0, math.pi / 2, angle_step)
+    e1 = np.stack((np.cos(theta), np.sin(theta)), axis=1)  # (K, 2)
+    e2 = np.stack((-np.sin(theta), np.cos(theta)), axis=1)
+    mean = p.mean(axis=0)
+    q = p - mean
+    c1, c2 = e1 @ q.T, e2 @ q.T  # (K, N)
+
+    def edge_dist(c: np.ndarray) -> np.ndarray:
+        lo, hi = c.min(axis=1, keepdims=True), c.max(axis=1, keepdims=True)
+        return np.minimum(hi - c, c - lo)
+
+    d = np.minimum(edge_dist(c1), edge_dist(c2))
+    score = (1.0 / (d + d0)).sum(axis=1)
+    k = int(np.argmax(score))
+    axes = (e1[k], e2[k])
+    ext = [[float(c1[k].min()), float(c1[k].max())], [float(c2[k].min()), float(c2[k].max())]]
+    lens = (ext[0][1] - ext[0][0], ext[1][1] - ext[1][0])
+    long_first = _long_axis_first(lens[0], lens[1], min_size)
+    need = min_size if long_first else (min_size[1], min_size[0])
+    view = np.asarray(viewpoint, dtype=np.float64) - mean
+    for i in range(2):  # extend short sides away from the viewpoint
+        lo, hi = ext[i]
+        short = need[i] - (hi - lo)
+        if short > 0:
+            if float(view @ axes[i]) <= (lo + hi) / 2:
+                ext[i][1] = hi + short
+            else:
+                ext[i][0] = lo - short
+    centre = mean + axes[0] * sum(ext[0]) / 2 + axes[1] * sum(ext[1]) / 2
+    lens = (ext[0][1] - ext[0][0], ext[1][1] - ext[1][0])
+    if long_first:
+        yaw, size = theta[k], lens
+    else:
+        yaw, size = theta[k] + math.pi / 2, (lens[1], lens[0])
+    yaw = float(wrap_angle(yaw))
+    if yaw >= math.pi / 2:  # the long side's direction is defined modulo pi
+        yaw -= math.pi
+    return RectFit(yaw, (float(centre[0]), float(centre[1])), (float(size[0]), float(size[1])),
+                   float(score[k]))
+
+
+def _long_axis_first(len1: float, len2: float, min_size: tuple[float, float]) -> bool:
+    """Whether fitted axis 1 is the object's length. Without a size prior the longer
+    extent is the length; with one, the longer extent is the length unless it is closer
+    (in ratio) to the prior width than to the prior length (a rear face seen alone)."""
+    L, W = min_size
+    if L <= 0 or W <= 0:
+        return len1 >= len2
+    longer = max(len1, len2, 1e-6)
+    is_width = abs(math.log(longer / W)) < abs(math.log(longer / L))
+    return (len1 >= len2) != is_width
+
+
+def yaw_from_velocity(velocity_xy, min_speed: float = 1.0) -> float | None:
+    """Heading of the motion (rad) when the object moves faster than ``min_speed`` m/s."""
+    vx, vy = (float(x) for x in velocity_xy[:2])
+    if math.hypot(vx, vy) < min_speed:
+        return None
+    return math.atan2(vy, vx)
+
+
+def choose_yaw(shape_yaw: float | None = None, motion_yaw: float | None = None,
+               lane_yaw: float = 0.0) -> float:
+    """A vehicle's heading: the shape fit's axis (modulo pi) turned to agree with the
+    motion when both are known; else the motion; else the ego lane direction."""
+    if shape_yaw is not None and motion_yaw is not None:
+        cand = np.array([shape_yaw, shape_yaw + math.pi])
+        return float(wrap_angle(cand[np.argmin(np.abs(wrap_angle(cand - motion_yaw)))]))
+    if shape_yaw is not None:
+        cand = np.array([shape_yaw, shape_yaw + math.pi])  # the one nearer the lane direction
+        return float(wrap_angle(cand[np.argmin(np.abs(wrap_angle(cand - lane_yaw)))]))
+    if motion_yaw is not None:
+        return float(wrap_angle(motion_yaw))
+    return float(wrap_angle(lane_yaw))

@@ -1,0 +1,351 @@
+"""Stereo stage: disparity and depth of a rectified pair, and a coloured point cloud.
+
+OpenCV's semi-global matcher (StereoSGBM, 3-way mode) on the grey images, by default at
+half resolution (``scale = 0.5``: a quarter of the pixels and half the disparity range
+to search, which on KITTI costs no accuracy, see ``twin eval stereo``). Left-right
+consistency is SGBM's own check (``disp12_max_diff``) plus its uniqueness test; speckles
+are removed by SGBM's connected-component filter (``speckle_window``, ``speckle_range``).
+Optionally (``wls = true``) a right-view matcher and the weighted-least-squares filter
+of opencv-contrib's ``ximgproc`` fill holes guided by the image; that needs the
+``opencv-contrib-python-headless`` wheel in place of ``opencv-python-headless``.
+
+Depth is ``Z = f·B / (d + doffs)`` (:class:`twin.geometry.StereoRig`: ``doffs`` is 0
+for KITTI-style rectification, the Middlebury principal-point offset otherwise), points
+``X = x·Z/f``, ``Y = y·Z/f`` in the camera frame, then the ego frame.
+
+Convention: disparities in pixels of the full-resolution left image, ``d = u_left -
+u_right``, NaN where unknown; depth in metres, NaN where unknown. The point cloud (ego
+frame) goes to the side file ``stereo/points`` (binary PLY) for the viewers. When lifting
+ran, each object's range is fused with its robust box depth (the road-sign paper: random
+pixels inside the box, sorted, the middle averaged) weighted by the expected errors, and
+vehicles with enough stereo points get a yaw from a rectangle fit seen from above. The
+frame's disparity is kept in memory for later stages (:func:`stereo_result`). Debug
+images: ``disparity`` (colour map), ``bev`` (bird's-eye cloud), ``box_depth`` (samples).
+On a mono source the stage does nothing.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from twin.calib import Calibration
+from twin.errors import InputError
+from twin.geometry import BevGrid
+from twin.io import ply_bytes
+from twin.stage import Context, Stage, StageConfig
+
+MODES = {"sgbm": cv2.STEREO_SGBM_MODE_SGBM, "hh": cv2.STEREO_SGBM_MODE_HH,
+         "sgbm3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY, "hh4": cv2.STEREO_SGBM_MODE_HH4}
+CACHE_KEY = "stereo"
+
+
+@dataclass
+class StereoConfig(StageConfig):
+    scale: float = 0.5  # matching resolution relative to the image (1 = full)
+    num_disparities: int = 128  # search range in full-resolution px (rounded up to 16 when matching)
+    block_size: int = 5  # matched block side, px at matching resolution (odd)
+    p1: int = 8  # SGBM smoothness penalties, multiplied by block_size²
+    p2: int = 32
+    uniqueness: int = 10  # % margin of the best cost over the second best
+    disp12_max_diff: int = 1  # left-right consistency tolerance, matching px (-1: off)
+    speckle_window: int = 100  # largest speckle removed, px at matching resolution (0: off)
+    speckle_range: int = 2  # disparity step inside one component, matching px
+    pre_filter_cap: int = 63
+    mode: str = "sgbm3way"  # sgbm, hh, sgbm3way, hh4
+    pad_left: bool = True  # match the left band too (SGBM leaves num_disparities columns empty)
+    wls: bool = False  # opencv-contrib WLS filter with a right-view matcher (fills holes)
+    wls_lambda: float = 8000.0
+    wls_sigma: float = 1.5
+    max_depth: float = 80.0  # m: points further away are left out of the cloud
+    cloud_stride: int = 4  # px between point-cloud samples
+    cloud_max_points: int = 20000
+    box_samples: int = 256  # pixels sampled inside each object box for its robust depth
+    box_keep: float = 0.5  # middle share of the sorted samples averaged
+    disparity_sigma: float = 0.5  # px, matching noise behind the depth uncertainty
+    min_yaw_points: int = 40  # stereo points on an object needed to fit its yaw from shape
+
+
+@dataclass
+class StereoResult:
+    """One frame's stereo output, kept in memory for later stages."""
+
+    disparity: np.ndarray  # (H, W) float32, full-resolution px, NaN unknown
+    depth: np.ndarray  # (H, W) float32, m, NaN unknown
+    xyz: np.ndarray  # (N, 3) float32, ego frame, m
+    rgb: np.ndarray  # (N, 3) uint8, RGB
+
+
+def has_ximgproc() -> bool:
+    return hasattr(cv2, "ximgproc") and hasattr(cv2.ximgproc, "createDisparityWLSFilter")
+
+
+def matching_size(width: int, height: int, scale: float) -> tuple[int, int]:
+    if not 0 < scale <= 1:
+        raise ValueError(f"stereo scale must be in (0, 1], got {scale}")
+    return max(1, round(width * scale)), max(1, round(height * scale))
+
+
+class Matcher:
+    """SGBM (and WLS) objects for one configuration and matching size."""
+
+    def __init__(self, cfg: StereoConfig, width: int) -> None:
+        if cfg.mode not in MODES:
+            raise InputError(f"stereo mode '{cfg.mode}' is not one of {', '.join(MODES)}")
+        if not 0 < cfg.scale <= 1:
+            raise InputError(f"stereo scale must be in (0, 1], got {cfg.scale}")
+        if cfg.block_size < 1 or cfg.block_size % 2 == 0:
+            raise InputError(f"stereo block_size must be odd and positive, got {cfg.block_size}")
+        if cfg.wls and not has_ximgproc():
+            raise InputError("stereo option wls=true needs OpenCV's ximgproc module: install "
+                             "opencv-contrib-python-headless instead of opencv-python-headless")
+        w, _ = matching_size(width, 1, cfg.scale)
+        self.factor = width / w  # full-resolution px per matching px
+        nd = max(16, int(math.ceil(cfg.num_disparities / self.factor / 16.0)) * 16)
+        self.num_disparities = nd
+        self.pad_left = cfg.pad_left
+        b = cfg.block_size
+        self.left = cv2.StereoSGBM_create(
+            minDisparity=0, numDisparities=nd, blockSize=b, P1=cfg.p1 * b * b, P2=cfg.p2 * b * b,
+            disp12MaxDiff=cfg.disp12_max_diff, preFilterCap=cfg.pre_filter_cap,
+            uniquenessRatio=cfg.uniqueness, speckleWindowSize=cfg.speckle_window,
+            speckleRange=cfg.speckle_range, mode=MODES[cfg.mode])
+        self.right = self.wls = None
+        if cfg.wls:
+            self.right = cv2.ximgproc.createRightMatcher(self.left)
+            self.wls = cv2.ximgproc.createDisparityWLSFilter(self.left)
+            self.wls.setLambda(cfg.wls_lambda)
+            self.wls.setSigmaColor(cfg.wls_sigma)
+
+    def compute(self, left_bgr: np.ndarray, right_bgr: np.ndarray, scale: float) -> np.ndarray:
+        """Full-resolution float32 disparity, NaN where unknown."""
+        h, w = left_bgr.shape[:2]
+        size = matching_size(w, h, scale)
+        if right_bgr.shape[:2] != (h, w):
+            raise InputError(f"stereo pair sizes differ: left {w}x{h}, right "
+                             f"{right_bgr.shape[1]}x{right_bgr.shape[0]}")
+        gl, gr = _grey(left_bgr), _grey(right_bgr)
+        guide = left_bgr
+        if size != (w, h):  # grey first: area resampling of colour at odd sizes is slow
+            gl = cv2.resize(gl, size, interpolation=cv2.INTER_AREA)
+            gr = cv2.resize(gr, size, interpolation=cv2.INTER_AREA)
+            if self.wls is not None:
+                guide = cv2.resize(left_bgr, size, interpolation=cv2.INTER_AREA)
+        pad = self.num_disparities if self.pad_left else 0
+        if pad:  # replicate the first column so the left band finds small disparities
+            gl = cv2.copyMakeBorder(gl, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
+            gr = cv2.copyMakeBorder(gr, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
+            if self.wls is not None:
+                guide = cv2.copyMakeBorder(guide, 0, 0, pad, 0, cv2.BORDER_REPLICATE)
+        raw = self.left.compute(gl, gr)
+        if self.wls is not None:
+            raw_r = self.right.compute(gr, gl)
+            raw = self.wls.filter(raw, guide, disparity_map_right=raw_r)
+        if pad:
+            raw = raw[:, pad:]
+        disp = raw.astype(np.float32) * np.float32(1.0 / 16.0)
+        # unknown: SGBM marks (minDisparity - 1); WLS can saturate at int16 max where its
+        # confidence vanishes, so anything beyond the search range is unknown too; and a
+        # disparity larger than the column would match outside the right image
+        cols = np.arange(disp.shape[1], dtype=np.float32)
+        bad = (raw < 0) | (disp > self.num_disparities) | (disp > cols + 0.5)
+        disp[bad] = np.nan
+        if size != (w, h):
+            disp = cv2.resize(disp, (w, h), interpolation=cv2.INTER_NEAREST_EXACT)
+            disp *= np.float32(self.factor)
+        return disp
+
+
+def _grey(img: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img
+
+
+def compute_disparity(left_bgr: np.ndarray, right_bgr: np.ndarray,
+                      cfg: StereoConfig | None = None) -> np.ndarray:
+    """Disparity ``(H, W)`` float32 of a rectified pair in full-resolution px, NaN unknown."""
+    cfg = cfg or StereoConfig()
+    return Matcher(cfg, left_bgr.shape[1]).compute(left_bgr, right_bgr, cfg.scale)
+
+
+def depth_from_disparity(disparity: np.ndarray, focal: float, baseline: float,
+                         doffs: float = 0.0) -> np.ndarray:
+    """``Z = f·B / (d + doffs)`` as float32 (NaN where ``d + doffs <= 0`` or unknown);
+    the same formula as :meth:`twin.geometry.StereoRig.depth`."""
+    d = np.asarray(disparity, dtype=np.float32) + np.float32(doffs)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = np.float32(focal * baseline) / d
+    z[~(d > 0)] = np.nan
+    return z
+
+
+def point_cloud(disparity: np.ndarray, image_bgr: np.ndarray, calib: Calibration,
+                stride: int = 4, max_depth: float = 80.0,
+                max_points: int = 20000) -> tuple[np.ndarray, np.ndarray]:
+    """Subsampled coloured cloud: ego-frame points ``(N, 3)`` float32 and their RGB
+    ``(N, 3)`` uint8, from every ``stride``-th pixel with a known disparity and a depth up
+    to ``max_depth``; evenly thinned to ``max_points``."""
+    rig = calib.stereo
+    if rig is None:
+        raise InputError("the calibration has no stereo baseline")
+    s = max(1, int(stride))
+    off = s // 2
+    d = disparity[off::s, off::s]
+    vv, uu = np.nonzero(np.isfinite(d))
+    u, v = uu * s + off, vv * s + off
+    p_cam = rig.triangulate(u, v, d[vv, uu])
+    keep = np.isfinite(p_cam[:, 2]) & (p_cam[:, 2] > 0) & (p_cam[:, 2] <= max_depth)
+    p_cam, u, v = p_cam[keep], u[keep], v[keep]
+    if len(p_cam) > max_points > 0:
+        idx = np.linspace(0, len(p_cam) - 1, max_points).round().astype(np.int64)
+        p_cam, u, v = p_cam[idx], u[idx], v[idx]
+    xyz = calib.camera.cam_to_ego(p_cam).astype(np.float32) if len(p_cam) else np.zeros((0, 3), np.float32)
+    rgb = image_bgr[v, u][:, ::-1].astype(np.uint8) if image_bgr.ndim == 3 else \
+        np.repeat(image_bgr[v, u][:, None], 3, axis=1).astype(np.uint8)
+    return xyz, np.ascontiguousarray(rgb)
+
+
+def disparity_colormap(disparity: np.ndarray, max_disparity: float | None = None) -> np.ndarray:
+    """BGR colour map of a disparity (turbo: near is red, far is blue; unknown black)."""
+    d = np.asarray(disparity, dtype=np.float32)
+    valid = np.isfinite(d)
+    top = float(max_disparity) if max_disparity else (float(np.nanmax(d)) if valid.any() else 1.0)
+    scaled = cv2.convertScaleAbs(np.nan_to_num(d, nan=0.0), alpha=255.0 / max(top, 1e-6))
+    out = cv2.applyColorMap(scaled, cv2.COLORMAP_TURBO)
+    return cv2.bitwise_and(out, out, mask=valid.view(np.uint8))
+
+
+def render_bev(xyz: np.ndarray, rgb: np.ndarray, grid: BevGrid | None = None,
+               rectangles: list[np.ndarray] | None = None, grid_step: float = 10.0) -> np.ndarray:
+    """Bird's-eye image (BGR) of an ego-frame cloud: points in their colour on dark grey,
+    range rings every ``grid_step`` m, and optional rectangles (``(4, 2)`` ego x/y corner
+    arrays, drawn in yellow)."""
+    grid = grid or BevGrid()
+    h, w = grid.shape
+    img = np.full((h, w, 3), 30, np.uint8)
+    for x in np.arange(grid_step, grid.x_max + 1e-9, grid_step):  # distance lines
+        r = int(round((grid.x_max - x) / grid.resolution))
+        if 0 <= r < h:
+            img[r, :] = (60, 60, 60)
+    c0 = int(round(grid.y_max / grid.resolution))
+    if 0 <= c0 < w:
+        img[:, c0] = (60, 60, 60)
+    if len(xyz):
+        cr = np.floor(grid.to_bev(np.asarray(xyz, dtype=np.float64)[:, :2]) + 0.5).astype(np.int64)
+        ok = (cr[:, 0] >= 0) & (cr[:, 0] < w) & (cr[:, 1] >= 0) & (cr[:, 1] < h)
+        # far points first so that near (larger) ones are drawn on top
+        order = np.argsort(-np.asarray(xyz)[ok, 0], kind="stable")
+        cc, rr = cr[ok][order, 0], cr[ok][order, 1]
+        img[rr, cc] = np.asarray(rgb)[ok][order][:, ::-1]
+    for rect in rectangles or []:
+        pts = np.floor(grid.to_bev(np.asarray(rect, dtype=np.float64)) + 0.5).astype(np.int32)
+        cv2.polylines(img, [pts.reshape(-1, 1, 2)], True, (0, 230, 255), 1, cv2.LINE_AA)
+    # ego marker at the bottom centre
+    cv2.circle(img, (c0, h - 1), 4, (255, 255, 255), -1)
+    return img
+
+
+def stereo_result(ctx: Context) -> StereoResult | None:
+    """The stereo stage's result for this frame, when it ran in this process (it is not
+    in the scene files; a stage that needs it after a resume recomputes it with
+    :func:`compute_disparity`)."""
+    return ctx.frame._cache.get(CACHE_KEY)
+
+
+class Stereo(Stage):
+    """Disparity, depth and a point cloud of a rectified pair; stereo ranges and yaw of lifted objects."""
+
+    name = "stereo"
+    Config = StereoConfig
+    needs_right = True
+    after = ("lift",)  # refines lifted objects when lifting runs
+
+    def __init__(self, config: StereoConfig | None = None) -> None:
+        super().__init__(config)
+        self._matcher: Matcher | None = None
+        self._width: int | None = None
+
+    def matcher(self, width: int) -> Matcher:
+        if self._matcher is None or self._width != width:
+            self._matcher, self._width = Matcher(self.config, width), width
+        return self._matcher
+
+    def compute(self, left: np.ndarray, right: np.ndarray, calib: Calibration) -> StereoResult:
+        cfg = self.config
+        rig = calib.stereo
+        if rig is None:
+            raise InputError("stage 'stereo' needs a calibration with a stereo baseline")
+        if calib.camera.intrinsics.distorted:
+            raise InputError("stage 'stereo' needs a rectified pair, but the calibration has distortion")
+        disp = self.matcher(left.shape[1]).compute(left, right, cfg.scale)
+        depth = depth_from_disparity(disp, calib.camera.intrinsics.fx, rig.baseline, rig.doffs)
+        xyz, rgb = point_cloud(disp, left, calib, cfg.cloud_stride, cfg.max_depth, cfg.cloud_max_points)
+        return StereoResult(disp, depth, xyz, rgb)
+
+    def process(self, ctx: Context) -> dict:
+        right = ctx.frame.right
+        if right is None:  # a mono source: nothing to match (keeps default stage lists usable)
+            return {}
+        res = self.compute(ctx.frame.image, right, ctx.calib)
+        ctx.frame._cache[CACHE_KEY] = res
+        ctx.save("points", ".ply", ply_bytes(res.xyz, res.rgb))
+        # drawn only when the run has debug on
+        ctx.debug("disparity", lambda: disparity_colormap(res.disparity, self.config.num_disparities))
+        ctx.debug("bev", lambda: render_bev(res.xyz, res.rgb))
+        objects = ctx.get("objects")
+        if not objects:
+            return {}
+        objects = refine_objects(objects, res.depth, ctx.calib, self.config)
+        ctx.debug("box_depth", lambda: draw_samples(ctx.frame.image, res.depth, objects, self.config))
+        return {"objects": objects}
+
+
+def object_boxes(objects: list[dict]) -> np.ndarray:
+    return np.array([[o["box"][k] for k in ("x1", "y1", "x2", "y2")] for o in objects]).reshape(-1, 4)
+
+
+def refine_objects(objects: list[dict], depth: np.ndarray, calib: Calibration, cfg: StereoConfig) -> list[dict]:
+    """Objects with their range fused from stereo (robust box depth) and the ground-plane
+    cues, and a yaw from the shape of their stereo points seen from above where enough
+    points exist. Convention: ego frame, metres, radians."""
+    from .depth import fit_rectangle, pixel_point, sample_box, stereo_depth_sigma, surface_depth
+    from .lift import SIZE_PRIORS, height_sigmas, lift_ground
+
+    cam = calib.camera
+    k = cam.intrinsics
+    lifted = [o for o in objects if o.get("box") and o.get("size")]
+    if not lifted:
+        return objects
+    boxes = object_boxes(lifted)
+    z = np.array([surface_depth(depth, b, cfg.box_samples, cfg.box_keep) for b in boxes])
+    # disparity noise (Z²·σd/fB) plus a floor for the object's own depth extent
+    sigma = np.hypot(stereo_depth_sigma(z, k.fx, calib.baseline, cfg.disparity_sigma), 0.03 * z)
+    sizes = np.array([SIZE_PRIORS.get(o["cls"], SIZE_PRIORS["other"]) for o in lifted])
+    res = lift_ground(cam, boxes, sizes, np.array([bool(o.get("truncated")) for o in lifted]),
+                      height_sigma=height_sigmas([o["cls"] for o in lifted]), extra_z=z, extra_sigma=sigma)
+    out = {id(o): o for o in objects}
+    for o, b, zi, ctr, size, conf in zip(lifted, boxes, z, res["center"], res["size"], res["confidence"]):
+        new = dict(o, center=[round(float(x), 4) for x in ctr], size=[round(float(x), 4) for x in size],
+                   confidence=round(float(conf), 3))
+        if np.isfinite(zi) and o["cls"] in ("car", "truck", "bus"):
+            u, v, zz = sample_box(depth, b, cfg.box_samples * 2)
+            near = np.abs(zz - zi) < 0.5 * size[0] + 1.0  # the object's own surface, not background
+            if near.sum() >= cfg.min_yaw_points:
+                fit = fit_rectangle(pixel_point(cam, u[near], v[near], zz[near])[:, :2],
+                                    min_size=(float(size[0]), float(size[1])), viewpoint=tuple(cam.t[:2]))
+                # the shape fixes the axis modulo pi: keep the heading nearest the lane direction
+                new["yaw"] = round(float(fit.yaw), 4)
+        out[id(o)] = new
+    return [out[id(o)] for o in objects]
+
+
+def draw_samples(image: np.ndarray, depth: np.ndarray, objects: list[dict], cfg: StereoConfig) -> np.ndarray:
+    from .depth import draw_box_samples, sample_box
+
+    out = image
+    for b in object_boxes([o for o in objects if o.get("box")]):
+        u, v, z = sample_box(depth, b, cfg.box_samples)
+        out = draw_box_samples(out, b, u, v, z, cfg.box_keep)
+    return out
