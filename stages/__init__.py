@@ -7,9 +7,11 @@ from __future__ import annotations
 from twin.stage import Stage
 
 from .detect import Detect
+from .lanes import Lanes
 from .lift import Lift
 from .stereo import Stereo
 from .track import Track
 
 STAGES: dict[str, type[Stage]] = {s.name: s for s in (Detect, Lift, Track)}
 STAGES[Stereo.name] = Stereo
+STAGES["lanes"] = Lanes

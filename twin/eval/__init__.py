@@ -13,6 +13,7 @@ EVALUATIONS: dict[str, str] = {
     "stereo": "twin.eval.stereo",
     "depth": "twin.eval.depth",
     "tracking": "twin.eval.tracking",
+    "lanes": "twin.eval.lanes",
 }
 """Evaluation name -> module path."""
 
