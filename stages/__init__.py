@@ -7,11 +7,17 @@ from __future__ import annotations
 from twin.stage import Stage
 
 from .detect import Detect
+from .ego import Ego
+from .flow import Flow
 from .lanes import Lanes
 from .lift import Lift
+from .motion import Motion
 from .stereo import Stereo
 from .track import Track
 
 STAGES: dict[str, type[Stage]] = {s.name: s for s in (Detect, Lift, Track)}
 STAGES[Stereo.name] = Stereo
 STAGES["lanes"] = Lanes
+STAGES[Flow.name] = Flow
+STAGES[Ego.name] = Ego
+STAGES[Motion.name] = Motion

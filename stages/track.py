@@ -249,7 +249,7 @@ class Track(Stage):
     name = "track"
     Config = TrackConfig
     requires = ("lift",)
-    after = ("stereo",)  # track stereo-refined positions when stereo runs
+    after = ("stereo", "ego")  # stereo-refined positions and the ego stage's motion, when they run
     stateful = True
 
     def __init__(self, config: TrackConfig | None = None) -> None:

@@ -97,7 +97,7 @@ def test_kitti_tracking_layout():
     seq = data_path("kitti-tracking", "training", "image_02", "0001")
     src = open_source(seq)
     assert src.kind == "kitti-tracking" and len(src) == 3
-    assert src.frame(1).timestamp == pytest.approx(1.5)  # frame 15 at 10 Hz
+    assert src.frame(1).timestamp == pytest.approx(15 * 0.10361)  # frame 15 at the KITTI frame rate
     assert src.frame(0).ego["source"] == "gps"
 
 

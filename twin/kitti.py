@@ -14,6 +14,10 @@ import numpy as np
 
 from .errors import InputError
 
+# s between KITTI camera frames: the cameras fire at about 9.65 Hz, not 10 (odometry times.txt);
+# layouts without timestamps (tracking, raw without timestamps.txt) use it
+FRAME_INTERVAL = 0.10361
+
 # KITTI class -> twin class (Van counts as car; Misc and DontCare are not objects)
 KITTI_TO_TWIN = {"Car": "car", "Van": "car", "Truck": "truck", "Pedestrian": "person",
                  "Person_sitting": "person", "Cyclist": "bicycle", "Tram": "other"}

@@ -19,7 +19,7 @@ import numpy as np
 from . import calib as calib_io
 from .calib import Calibration
 from .errors import InputError
-from .kitti import read_oxts
+from .kitti import FRAME_INTERVAL, read_oxts
 from .stage import FrameInput
 
 IMAGE_EXTS = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".webp"}
@@ -203,7 +203,7 @@ class TrackingLabelsSource(Source):
         n = len(ego) if ego else last + 1
         cal = calib_io.load(root / "calib" / f"{seq}.txt", width, height)
         super().__init__(root / "label_02" / f"{seq}.txt", "kitti-tracking-labels", [Path()] * n, cal,
-                         timestamps=[i / 10.0 for i in range(n)], ego=ego)
+                         timestamps=[i * FRAME_INTERVAL for i in range(n)], ego=ego)
 
     def frame(self, i: int) -> FrameInput:
         f = super().frame(i)
@@ -265,7 +265,8 @@ def open_tracking(path: Path, calib_file: Path | None) -> Source:
     if oxts_file.is_file():
         oxts = _ego_from_oxts(read_oxts(oxts_file))
         ego = [oxts[i] if i < len(oxts) else None for i in ids]
-    return Source(path, "kitti-tracking", left, cal, right, timestamps=[i / 10.0 for i in ids], ego=ego)
+    return Source(path, "kitti-tracking", left, cal, right, timestamps=[i * FRAME_INTERVAL for i in ids],
+                  ego=ego)
 
 
 def open_raw(path: Path, calib_file: Path | None) -> Source:
@@ -280,7 +281,7 @@ def open_raw(path: Path, calib_file: Path | None) -> Source:
                      if p.is_file()), date / "calib_cam_to_cam.txt")
     cal = _calib_or(cal_file, calib_file, left[0])
     ids = _frame_ids(left)
-    return Source(path, "kitti-raw", left, cal, right, timestamps=[i / 10.0 for i in ids])
+    return Source(path, "kitti-raw", left, cal, right, timestamps=[i * FRAME_INTERVAL for i in ids])
 
 
 def open_object(path: Path, calib_file: Path | None) -> Source:

@@ -13,6 +13,8 @@ EVALUATIONS: dict[str, str] = {
     "stereo": "twin.eval.stereo",
     "depth": "twin.eval.depth",
     "tracking": "twin.eval.tracking",
+    "motion": "twin.eval.motion",
+    "ego": "twin.eval.ego",
     "lanes": "twin.eval.lanes",
 }
 """Evaluation name -> module path."""

@@ -2,7 +2,7 @@
 
 Labelled boxes are replayed (``--boxes gt``) through lifting and tracking; OXTS gives the
 ego motion. Ground truth world velocity is differentiated from the labelled 3D positions
-carried into a world frame integrated from OXTS (forward speed and yaw rate at 10 Hz).
+carried into a world frame integrated from OXTS (forward speed and yaw rate per frame).
 Cars (Car, Van) within 40 m count; moving means world speed > 0.5 m/s.
 """
 
@@ -15,8 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
+from twin.kitti import FRAME_INTERVAL
+
 HELP = "id switches, world velocity error and moving/parked accuracy on the KITTI tracking layout"
-DT = 0.1
+DT = FRAME_INTERVAL
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

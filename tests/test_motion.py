@@ -1,0 +1,141 @@
+import json
+import pickle
+
+import numpy as np
+import pytest
+
+from twin.geometry import Camera, Intrinsics
+from twin.kitti import FRAME_INTERVAL
+from twin.stages.flow import BoxMotion
+from twin.stages.motion import MotionClassifier, MotionConfig, draw_motion, fit_velocity, label, visible_face_depth
+from twin.stages.track import measurement_cov
+
+from .conftest import data_path
+from .golden import assert_golden
+
+ORIGIN = np.array([0.0, 0.0])
+
+
+def drive(clf, frames, ego_speed, world_xy, cls="car", noise=0.0, dt=0.1, seed=0, flow=None):
+    """Feed one track; ``world_xy(t)`` its world position; returns the labels per frame."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(frames):
+        t = i * dt
+        clf.advance(t, {"speed": ego_speed, "yaw_rate": 0.0})
+        p = np.asarray(world_xy(t)) - [ego_speed * t, 0.0]  # ego frame, straight road
+        z = p + rng.normal(0, noise * max(p[0], 1.0), 2) * [1.0, 0.1]
+        fv = flow(t) if flow else None
+        tm = clf.update(1, cls, t, z, measurement_cov(z, ORIGIN, 0.05), fv)
+        out.append(label(tm))
+    return out
+
+
+def test_parked_car_passed_by_the_ego_is_parked():
+    labels = drive(MotionClassifier(MotionConfig()), 30, 12.0, lambda t: (40.0, -4.0), noise=0.01)
+    assert labels[0] == "unknown" and set(labels[3:]) == {"parked"}
+
+
+def test_slow_car_ahead_driving_with_the_ego_is_moving():
+    # the Einstein report's failure case: almost no image motion, yet 10.4 m/s in the world
+    labels = drive(MotionClassifier(MotionConfig()), 30, 10.0, lambda t: (18.0 + 10.4 * t, 0.0), noise=0.01)
+    assert set(labels[3:]) == {"moving"}
+
+
+def test_stopped_after_moving_with_hysteresis():
+    def x(t):  # brakes from 8 m/s to rest at t = 2 s, stays
+        return (20.0 + (8.0 * t - 2.0 * t * t if t < 2.0 else 8.0), 0.0)
+
+    labels = drive(MotionClassifier(MotionConfig()), 50, 0.0, x, noise=0.005)
+    assert labels[10] == "moving"
+    assert labels[-1] == "stopped"
+    # hysteresis: once moving, no flicker while it slows down
+    first_rest = next(i for i, s in enumerate(labels) if s == "stopped")
+    assert all(s == "moving" for s in labels[5:first_rest])
+    assert all(s == "stopped" for s in labels[first_rest:])
+
+
+def test_people_at_rest_are_stopped_and_walkers_moving():
+    assert drive(MotionClassifier(MotionConfig()), 20, 8.0, lambda t: (20.0, -6.0), cls="person")[-1] == "stopped"
+    assert drive(MotionClassifier(MotionConfig()), 20, 8.0, lambda t: (20.0 + 1.4 * t, -6.0),
+                 cls="person")[-1] == "moving"
+
+
+def test_flow_evidence_decides_a_new_track_early():
+    flow = lambda t: (np.array([10.0, 0.0]), np.eye(2) * 0.5)  # noqa: E731
+    labels = drive(MotionClassifier(MotionConfig()), 3, 10.0, lambda t: (18.0 + 10.0 * t, 0.0), flow=flow)
+    assert labels[1] == "moving"  # from the first frame pair's flow, before 3 positions exist
+
+
+def test_contradicting_flow_is_dropped():
+    clf = MotionClassifier(MotionConfig())
+    bad = lambda t: (np.array([-9.0, 0.0]), np.eye(2) * 0.05) if t > 0.5 else None  # noqa: E731
+    labels = drive(clf, 20, 10.0, lambda t: (30.0, 3.0), flow=bad, noise=0.005)
+    assert labels[-1] == "parked"
+
+
+def test_without_ego_motion_state_is_unknown():
+    clf = MotionClassifier(MotionConfig())
+    for i in range(10):
+        clf.advance(i * 0.1, None)
+        tm = clf.update(1, "car", i * 0.1, np.array([20.0, 0.0]), np.eye(2) * 0.1)
+    assert label(tm) == "unknown"
+
+
+def test_fit_velocity_and_variance_factor():
+    pos = [(t, np.array([2.0 * t, 1.0]), np.eye(2) * 0.25) for t in np.arange(0.0, 1.0, 0.1)]
+    f = fit_velocity(0.9, pos)
+    np.testing.assert_allclose(f.v, [2.0, 0.0], atol=1e-9)
+    g = fit_velocity(0.9, pos, prior_dof=4.0)  # exact data: the residuals shrink the covariance
+    assert g.cov[0, 0] < f.cov[0, 0] and g.significance > f.significance
+
+
+def test_state_round_trip():
+    c1 = MotionClassifier(MotionConfig())
+    drive(c1, 8, 10.0, lambda t: (20.0 + 12 * t, 0.0))
+    c2 = MotionClassifier(MotionConfig())
+    c2.load(pickle.loads(pickle.dumps(c1.state())))
+    assert c2.tracks[1].state == c1.tracks[1].state and np.allclose(c2.pose, c1.pose)
+
+
+def test_surface_depth_is_nearer_than_the_centre():
+    cam = Camera.mounted(Intrinsics(700.0, 700.0, 620.0, 190.0, 1242, 375), 1.65)
+    z = visible_face_depth(cam, [20.0, 0.0, 0.75], [4.0, 1.6, 1.5], 0.0)
+    assert z == pytest.approx(18.0, abs=0.05)
+
+
+def test_golden_motion_arrows():
+    img = np.full((180, 320, 3), 90, np.uint8)
+    objs = [{"track_id": 1, "box": {"x1": 40, "y1": 80, "x2": 110, "y2": 130}, "motion": "moving"},
+            {"track_id": 2, "box": {"x1": 180, "y1": 90, "x2": 230, "y2": 125}, "motion": "parked"},
+            {"track_id": 3, "box": {"x1": 250, "y1": 60, "x2": 300, "y2": 140}, "motion": "stopped"},
+            {"track_id": 4, "box": {"x1": 140, "y1": 20, "x2": 170, "y2": 50}, "motion": "unknown"}]
+    flows = {1: BoxMotion(50, np.array([3.0, -1.0]), np.array([4.0, -2.0]), float(np.arctan2(2.0, 4.0)), 0.1,
+                          residual=np.array([4.0, -2.0])),
+             2: BoxMotion(30, np.zeros(2), np.array([0.2, 0.1]), None, 0.01, residual=np.array([0.2, 0.1]))}
+    assert_golden("motion/arrows", draw_motion(img, objs, flows), tol=1.0)
+
+
+def test_kitti_tracking_state_accuracy_target(tmp_path):
+    """The issue's target: >= 0.90 moving/parked accuracy on replayed KITTI tracking labels
+    (cars within 40 m, ground truth world speed > 0.5 m/s), from the tracks alone."""
+    import argparse
+
+    from twin.eval import motion
+
+    root = data_path("kitti-tracking", "training")
+    args = argparse.Namespace(synth_seed=None, data_dir=str(root), sequences=None, max_range=40.0,
+                              frame_interval=FRAME_INTERVAL, quiet=True, boxes="gt")
+    m = motion.run(args)
+    assert m["state_accuracy"] >= 0.90
+    assert m["state_coverage"] >= 0.95
+    assert m["state_accuracy"] > m["tracker_state_accuracy"]
+
+
+def test_cli_motion_eval_synthetic(tmp_path, capsys):
+    from twin.cli import main
+
+    assert main(["eval", "motion", "--synth-seed", "3", "--frames", "25", "--quiet"]) == 0
+    m = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert m["state_count"] > 50 and 0.0 <= m["state_accuracy"] <= 1.0
+    assert m["state_accuracy_by_label"]["moving"] >= 0.8
