@@ -9,8 +9,10 @@ from twin.stage import Stage
 from .detect import Detect
 from .ego import Ego
 from .flow import Flow
+from .lamps import Brake, Indicator
 from .lanes import Lanes
 from .lift import Lift
+from .lights import Lights
 from .motion import Motion
 from .stereo import Stereo
 from .track import Track
@@ -18,6 +20,9 @@ from .track import Track
 STAGES: dict[str, type[Stage]] = {s.name: s for s in (Detect, Lift, Track)}
 STAGES[Stereo.name] = Stereo
 STAGES["lanes"] = Lanes
+STAGES[Lights.name] = Lights
+STAGES[Brake.name] = Brake
+STAGES[Indicator.name] = Indicator
 STAGES[Flow.name] = Flow
 STAGES[Ego.name] = Ego
 STAGES[Motion.name] = Motion

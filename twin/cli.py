@@ -99,6 +99,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from .runner import Runner
     from .sources import open_source
     from .synth import synthesize
+    from .validate import validate_run
 
     out = Path(args.out)
     data = synthesize(out / "synth", frames=args.frames, seed=args.seed, preset=args.preset,
@@ -106,7 +107,13 @@ def cmd_demo(args: argparse.Namespace) -> int:
     summary = Runner(open_source(data), out / "run", build_stages(None, []), force=True).run(
         progress=not args.quiet)
     _print_summary(summary)
-    print(f"run folder: {summary.out}   (check it with: twin validate {summary.out})")
+    errors, count = validate_run(summary.out)
+    if errors:
+        raise StageError(f"{len(errors)} invalid frame(s) in {summary.out}: {errors[0]}")
+    print(f"run folder: {summary.out} ({count} frames, all valid)")
+    from .viewer.rerun_view import write_recording_and_print
+
+    write_recording_and_print(summary.out, Path(args.rrd) if args.rrd else out / "demo.rrd")
     return 0
 
 
@@ -137,6 +144,22 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_view(args: argparse.Namespace) -> int:
+    if args.viser:
+        if args.save or args.serve:
+            raise InputError("--save and --serve go with --rerun; --viser serves the run itself")
+        from .viewer.viser_view import serve
+
+        serve(args.run_dir, host=args.host, port=args.port or 8080, frames_dir=args.frames_dir, play=args.play)
+        return 0
+    if args.save and args.serve:
+        raise InputError("choose one of --save FILE.rrd and --serve")
+    from .viewer.rerun_view import view
+
+    return view(args.run_dir, save=args.save, serve=args.serve, host=args.host, port=args.port,
+                frames_dir=args.frames_dir, image_format=args.image_format)
+
+
 def cmd_schema(args: argparse.Namespace) -> int:
     from .schema import schema_text
 
@@ -154,11 +177,13 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--version", action="version", version=f"twin {__version__}")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    d = sub.add_parser("demo", help="synthesise a sequence and run every stage on it", formatter_class=fmt)
+    d = sub.add_parser("demo", help="synthesise a sequence, run every stage on it and write a Rerun recording",
+                       formatter_class=fmt)
     d.add_argument("--out", default="twin-demo", help="folder for the synthetic data and the run (default: %(default)s)")
     d.add_argument("--frames", type=int, default=60, help="number of frames (default: %(default)s)")
     d.add_argument("--seed", type=int, default=0, help="scene seed (default: %(default)s)")
     d.add_argument("--preset", choices=("small", "kitti"), default="small", help="image size preset (default: %(default)s)")
+    d.add_argument("--rrd", help="Rerun recording to write at the end (default: OUT/demo.rrd)")
     d.add_argument("--quiet", action="store_true", help="no progress bars")
     d.set_defaults(func=cmd_demo)
 
@@ -199,6 +224,26 @@ def parser() -> argparse.ArgumentParser:
     v = sub.add_parser("validate", help="check every frame of a run folder against the scene schema")
     v.add_argument("run_dir", help="run folder written by 'twin run' or 'twin demo'")
     v.set_defaults(func=cmd_validate)
+
+    w = sub.add_parser("view", help="show a run's 3D twin: a Rerun recording (native or web viewer) or Viser",
+                       formatter_class=fmt,
+                       epilog="examples:\n  twin view RUN --rerun --save twin.rrd   then: rerun twin.rrd\n"
+                              "  twin view RUN --rerun --serve          Rerun web viewer at http://127.0.0.1:9090\n"
+                              "  twin view RUN --viser                  Viser at http://127.0.0.1:8080")
+    w.add_argument("run_dir", help="run folder (frames/), or a 'twin synth' folder (truth/)")
+    which = w.add_mutually_exclusive_group()
+    which.add_argument("--rerun", action="store_true", help="Rerun recording (the default)")
+    which.add_argument("--viser", action="store_true", help="serve a Viser browser scene")
+    w.add_argument("--save", metavar="FILE.rrd", help="write the recording there and stop")
+    w.add_argument("--serve", action="store_true", help="serve the recording in the Rerun web viewer")
+    w.add_argument("--host", default="127.0.0.1", help="address to bind the servers to (default: %(default)s)")
+    w.add_argument("--port", type=int, help="port of the Viser server (default 8080) or of the Rerun web viewer "
+                                            "(default 9090)")
+    w.add_argument("--frames-dir", help="frame folder inside RUN_DIR (default: frames/, else truth/)")
+    w.add_argument("--image-format", choices=("jpeg", "keep", "none"), default="jpeg",
+                   help="camera images in the recording: JPEG, as on disk, or none (default: %(default)s)")
+    w.add_argument("--play", action="store_true", help="Viser: start playing at once")
+    w.set_defaults(func=cmd_view)
 
     sc = sub.add_parser("schema", help="print the scene JSON Schema")
     sc.set_defaults(func=cmd_schema)

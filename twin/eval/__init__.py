@@ -16,6 +16,8 @@ EVALUATIONS: dict[str, str] = {
     "motion": "twin.eval.motion",
     "ego": "twin.eval.ego",
     "lanes": "twin.eval.lanes",
+    "traffic-lights": "twin.eval.lights",
+    "lights": "twin.eval.lights",
 }
 """Evaluation name -> module path."""
 

@@ -1,0 +1,12 @@
+#!/usr/bin/env bash
+# Install what the tests need and run them: the package with its test extra, and headless
+# Chromium for the browser tests where apt-get can install it (they skip, saying why,
+# where it is missing).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+if ! command -v chromium >/dev/null 2>&1 && command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = 0 ]; then
+  { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver; } \
+    >/dev/null 2>&1 || echo "chromium could not be installed: the browser tests will skip"
+fi
+python3 -m pip install -q -e ".[test]"
+python3 -m pytest -q

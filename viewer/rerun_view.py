@@ -1,0 +1,627 @@
+"""The 3D twin as a Rerun recording, built from a run folder's scene JSON alone.
+
+Entity tree (Z-up world = the ego frame of the first frame; timelines ``frame`` and
+``time`` from the frames' index and timestamp)::
+
+    world                                   ViewCoordinates RIGHT_HAND_Z_UP (static)
+    world/ego_path                          the ego's integrated path (static)
+    world/ego                               Transform3D per frame (odometry)
+    world/ego/vehicle                       ego car mesh (static)
+    world/ego/camera                        Transform3D = T_ego_cam
+    world/ego/camera/image                  Pinhole (intrinsics) + EncodedImage
+    world/ego/camera/image/objects          Boxes2D of the objects' pixel boxes
+    world/ego/camera/image/{traffic_lights,signs,skeletons}
+    world/ego/road                          road surface between the outer lane lines
+    world/ego/lanes                         LineStrips3D, lane colours, dashes cut out
+    world/ego/objects/CLASS                 Boxes3D (yaw; label: class, track id, speed)
+    world/ego/objects/CLASS/labels          the labels, shown above the boxes
+    world/ego/meshes/CLASS                  class mesh (static) + InstancePoses3D per frame
+    world/ego/meshes/traffic_light_STATE    traffic-light mesh lit in STATE, + poses
+    world/ego/meshes/sign_KIND              sign meshes, + poses
+    world/ego/velocity                      Arrows3D of moving objects (where they are in 1 s)
+    world/ego/lamps                         lit brake lamps / blinking indicators (cubes)
+    world/ego/skeletons[/joints]            pedestrian skeletons from 3D keypoints
+    world/ego/points/NAME                   point clouds the stages left in ``Frame.files`` (PLY)
+    world/ego/traffic_lights[/lamp]         housings coloured by state with labels, the lit lamp
+    world/ego/signs                         sign plates with their value
+    debug/STAGE/NAME                        per-stage debug images
+    events                                  TextLog of the frame's events
+    plots/ego_speed                         Scalars
+
+Static assets (meshes, annotation, view coordinates) are logged once; per frame only
+poses and the frame's own data. Entities that had data on the previous frame and have
+none now get an empty batch, so nothing lingers.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import time
+from collections import defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from . import colors
+from .run_folder import (FOLLOW_EYE, LABEL_LIFT, MESH_FOR_SIGN, MeshLibrary, Odometry, RunFolder,
+                         fixture_placement, lamp_cubes, lamp_size, lane_strips, light_label, mat_to_quat_xyzw,
+                         mesh_for, object_label, object_placement, object_size, read_ply_points, road_surface,
+                         sign_label, skeleton_segments, velocity_arrow, yaw_quat_xyzw)
+
+APP_ID = "twin"
+EGO_MESH_OFFSET = (-0.9, 0.0, 0.0)  # the ego car's centre behind the camera, m
+LIGHT_HOUSING_HALF = (0.16, 0.21, 0.56)
+LIGHT_LAMP_OFFSET = {"red": 0.37, "yellow": 0.0, "green": -0.37}  # above the housing centre, m
+SIGN_HALF = (0.03, 0.36, 0.36)
+IMAGE_FORMATS = ("jpeg", "keep", "none")
+
+
+def _rr():
+    import rerun as rr
+
+    return rr
+
+
+@dataclass
+class RecordingStats:
+    path: Path
+    frames: int
+    seconds: float  # the whole write: static assets, frames, flush
+    frame_seconds: float  # logging the frames alone (with their share of flushes)
+    bytes: int
+
+    @property
+    def ms_per_frame(self) -> float:
+        return 1e3 * self.frame_seconds / max(1, self.frames)
+
+    @property
+    def kib_per_frame(self) -> float:
+        return self.bytes / 1024 / max(1, self.frames)
+
+
+def encode_image(path: Path, image_format: str = "jpeg", quality: int = 85) -> tuple[bytes, str] | None:
+    """Bytes and media type of an image for the recording: JPEG files as they are, other
+    images re-encoded as JPEG (``jpeg``) or kept (``keep``); None for ``none``."""
+    if image_format == "none":
+        return None
+    suffix = path.suffix.lower()
+    data = path.read_bytes()
+    if suffix in (".jpg", ".jpeg"):
+        return data, "image/jpeg"
+    if image_format == "keep":
+        return data, "image/png" if suffix == ".png" else None
+    import cv2
+
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        return None
+    if img.dtype != np.uint8:  # 16-bit depth and the like: keep them lossless
+        return data, "image/png" if suffix == ".png" else None
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, quality])
+    return (buf.tobytes(), "image/jpeg") if ok else None
+
+
+# --------------------------------------------------------------------------- blueprint --
+def blueprint(debug_names: list[str] = (), *, play_state: str | None = None, panels: str = "collapsed",
+              fps: float | None = None):
+    """The 3D twin beside the camera view; debug images, events and the ego speed in
+    tabs below the camera. ``panels`` is the state of the side panels."""
+    import rerun.blueprint as rrb
+
+    # the view's origin is the ego, so the eye rides along with it (eye in ego coordinates)
+    eye = rrb.EyeControls3D(position=FOLLOW_EYE[0], look_target=FOLLOW_EYE[1], eye_up=(0.0, 0.0, 1.0))
+    twin3d = rrb.Spatial3DView(name="3D twin", origin="world/ego", eye_controls=eye,
+                               background=(236, 239, 243),
+                               contents=["+ /world/**", "- /world/ego/camera/image/objects",
+                                         "- /world/ego/camera/image/traffic_lights",
+                                         "- /world/ego/camera/image/signs",
+                                         "- /world/ego/camera/image/skeletons"])
+    camera = rrb.Spatial2DView(name="camera", origin="world/ego/camera/image",
+                               contents=["$origin/**", "/world/ego/lanes", "/world/ego/objects/**",
+                                         "/world/ego/traffic_lights", "/world/ego/signs"])
+    below = [rrb.Spatial2DView(name=n, origin=f"debug/{n}") for n in debug_names]
+    below += [rrb.TimeSeriesView(name="ego speed", origin="plots"), rrb.TextLogView(name="events", origin="events")]
+    right = rrb.Vertical(camera, rrb.Tabs(*below), row_shares=[3, 2])
+    return rrb.Blueprint(
+        rrb.Horizontal(twin3d, right, column_shares=[3, 2]),
+        rrb.BlueprintPanel(state=panels), rrb.SelectionPanel(state=panels),
+        rrb.TimePanel(state="collapsed" if panels != "expanded" else "expanded", timeline="frame",
+                      play_state=play_state, fps=fps),
+    )
+
+
+# ------------------------------------------------------------------------------ logger --
+class _Column:
+    """Rows of one entity, sent with ``send_columns`` (far cheaper than a ``log`` per frame)."""
+
+    def __init__(self, kind: str, fields: dict, empty: dict | None = None) -> None:
+        self.kind = kind
+        self.frames: list[int] = []
+        self.times: list[float] = []
+        self.data: dict[str, list] = {name: [] for name in fields}
+        self.empty = empty or {name: ([] if isinstance(v, list) else np.zeros((0,) + np.shape(v)[1:], np.asarray(v).dtype))
+                               for name, v in fields.items()}
+
+    def add(self, frame: int, t: float, fields: dict | None) -> None:
+        self.frames.append(frame)
+        self.times.append(t)
+        src = fields if fields is not None else self.empty
+        for name, rows in self.data.items():
+            rows.append(src.get(name, self.empty[name]))
+
+    def send(self, rr, rec, entity: str) -> None:
+        if not self.frames:
+            return
+        arch = getattr(rr, self.kind)
+        columns = []
+        for name, rows in self.data.items():
+            lengths = [len(r) for r in rows]
+            if isinstance(rows[0], list):
+                flat = [x for r in rows for x in r]
+            else:
+                flat = np.concatenate(rows)
+            columns.extend(arch.columns(**{name: flat}).partition(lengths))
+        rec.send_columns(entity, indexes=[rr.TimeColumn("frame", sequence=self.frames),
+                                          rr.TimeColumn("time", duration=self.times)], columns=columns)
+        self.frames, self.times = [], []
+        self.data = {name: [] for name in self.data}
+
+
+class RecordingWriter:
+    """Logs frames of a run folder into a Rerun recording stream.
+
+    Batches (boxes, poses, lanes, ...) are buffered per entity and sent as columns every
+    ``flush_every`` frames and at :meth:`finish`; the camera image, ego pose and other
+    one-per-frame items are logged directly."""
+
+    def __init__(self, rec, run: RunFolder, *, meshes: MeshLibrary | None = None,
+                 image_format: str = "jpeg", jpeg_quality: int = 85, flush_every: int = 100) -> None:
+        if image_format not in IMAGE_FORMATS:
+            raise ValueError(f"image_format must be one of {IMAGE_FORMATS}, got {image_format!r}")
+        self.rr = _rr()
+        self.rec = rec
+        self.run = run
+        self.meshes = meshes if meshes is not None else MeshLibrary()
+        self.image_format = image_format
+        self.jpeg_quality = jpeg_quality
+        self.flush_every = flush_every
+        self.odo = Odometry()
+        self.path: list[tuple[float, float, float]] = []
+        self._cols: dict[str, _Column] = {}
+        self._live: set[str] = set()
+        self._static_meshes: set[str] = set()
+        self._camera_key = None
+        self._pinhole_key = None
+        self._now = (0, 0.0)
+        self.frames = 0
+
+    # static ---------------------------------------------------------------------------
+    def log_static(self) -> None:
+        rr = self.rr
+        self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        self.rec.log("world/ego", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        ego = self.meshes.get("car")
+        if ego is not None:
+            self.rec.log("world/ego/vehicle", rr.Transform3D(translation=EGO_MESH_OFFSET), static=True)
+            self._log_mesh("world/ego/vehicle", ego.tinted(colors.EGO))
+        else:
+            self.rec.log("world/ego/vehicle", rr.Boxes3D(centers=[EGO_MESH_OFFSET[:2] + (0.75,)],
+                                                         half_sizes=[(2.25, 0.9, 0.75)], colors=[colors.EGO],
+                                                         fill_mode="solid"), static=True)
+
+    def _log_mesh(self, entity: str, mesh) -> None:
+        rr = self.rr
+        self.rec.log(entity, rr.Mesh3D(vertex_positions=mesh.vertices, triangle_indices=mesh.faces,
+                                       vertex_normals=mesh.normals, vertex_colors=mesh.colors), static=True)
+        self._static_meshes.add(entity)
+
+    def _mesh_entity(self, entity: str, mesh_name: str, variant=None) -> bool:
+        """Log the class mesh at ``entity`` once; False when no mesh is available."""
+        if entity in self._static_meshes:
+            return True
+        mesh = self.meshes.get(mesh_name)
+        if mesh is None:
+            return False
+        self._log_mesh(entity, variant(mesh) if variant else mesh)
+        return True
+
+    # rows -----------------------------------------------------------------------------
+    def _row(self, entity: str, kind: str, style: dict | None = None, empty: dict | None = None, **fields) -> None:
+        """One frame of an entity's batch: ``fields`` are per-instance components, ``style``
+        components are logged once, statically, when the entity first appears."""
+        col = self._cols.get(entity)
+        if col is None:
+            col = self._cols[entity] = _Column(kind, fields, empty)
+            if style:
+                self.rec.log(entity, getattr(self.rr, kind).from_fields(**style), static=True)
+        col.add(*self._now, fields)
+        self._live.add(entity)
+
+    def _end_frame(self) -> None:
+        for entity, col in self._cols.items():  # entities with data before and none now
+            if entity not in self._live:
+                col.add(*self._now, None)
+        self._live = set()
+        if self.flush_every and self.frames % self.flush_every == 0:
+            self.flush()
+
+    def flush(self) -> None:
+        for entity, col in self._cols.items():
+            col.send(self.rr, self.rec, entity)
+
+    def _poses(self, entity: str, placements) -> None:
+        f32 = np.float32
+        self._row(entity, "InstancePoses3D",
+                  # no instance at all: one pose with zero scale hides the static mesh
+                  empty={"translations": np.array([[0.0, 0.0, -100.0]], f32), "scales": np.zeros((1, 3), f32),
+                         "quaternions": np.array([[0.0, 0.0, 0.0, 1.0]], f32)},
+                  translations=np.array([p.translation for p in placements], f32),
+                  quaternions=np.array([yaw_quat_xyzw(p.yaw) for p in placements], f32),
+                  scales=np.array([p.scale for p in placements], f32))
+
+    # per frame ------------------------------------------------------------------------
+    def log_frame(self, frame) -> None:
+        rr = self.rr
+        rec = self.rec
+        self._now = (frame.index, frame.timestamp)
+        rec.set_time("frame", sequence=frame.index)
+        rec.set_time("time", duration=frame.timestamp)
+        pose = self.odo.step(frame)
+        self.path.append(pose.translation)
+        rec.log("world/ego", rr.Transform3D(translation=pose.translation,
+                                            quaternion=rr.Quaternion(xyzw=yaw_quat_xyzw(pose.yaw))))
+        if frame.ego.speed is not None:
+            rec.log("plots/ego_speed", rr.Scalars(frame.ego.speed))
+        self._camera(frame)
+        self._lanes(frame, pose.odometer)
+        self._objects(frame)
+        self._traffic_lights(frame)
+        self._signs(frame)
+        self._debug(frame)
+        self._points(frame)
+        for ev in frame.events:
+            where = f" ({ev.distance:.1f} m)" if ev.distance is not None else ""
+            rec.log("events", rr.TextLog(f"{ev.kind}: {ev.message}{where}", level="INFO"))
+        self.frames += 1
+        self._end_frame()
+
+    def _camera(self, frame) -> None:
+        rr = self.rr
+        cam = frame.camera
+        T = np.asarray(cam.T_ego_cam, dtype=np.float64)
+        key = tuple(np.round(T, 9).ravel())
+        if key != self._camera_key:
+            self.rec.log("world/ego/camera", rr.Transform3D(
+                translation=T[:3, 3], quaternion=rr.Quaternion(xyzw=mat_to_quat_xyzw(T[:3, :3]))))
+            self._camera_key = key
+        k = cam.intrinsics
+        pkey = (k.fx, k.fy, k.cx, k.cy, k.width, k.height)
+        if pkey != self._pinhole_key:
+            self.rec.log("world/ego/camera/image", rr.Pinhole(
+                image_from_camera=[[k.fx, 0, k.cx], [0, k.fy, k.cy], [0, 0, 1]], resolution=[k.width, k.height],
+                camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=1.0))
+            self._pinhole_key = pkey
+        path = self.run.image_path(frame)
+        if path is not None:
+            enc = encode_image(path, self.image_format, self.jpeg_quality)
+            if enc is not None:
+                self.rec.log("world/ego/camera/image", rr.EncodedImage(contents=enc[0], media_type=enc[1]))
+
+    def _lanes(self, frame, odometer: float) -> None:
+        strips, cols = [], []
+        for lane in frame.lanes:
+            c = colors.lane_color(lane.color)
+            for s in lane_strips(lane, odometer):
+                strips.append((s + [0.0, 0.0, 0.03]).astype(np.float32))
+                cols.append(c)
+        if strips:
+            self._row("world/ego/lanes", "LineStrips3D", style={"radii": [0.07]},
+                      strips=strips, colors=np.array(cols, np.uint8))
+        road = road_surface(frame.lanes)
+        if road is not None:
+            v, f = road
+            self._row("world/ego/road", "Mesh3D", style={"albedo_factor": colors.rgba(colors.ROAD)},
+                      vertex_positions=v, triangle_indices=f)
+
+    def _objects(self, frame) -> None:
+        f32 = np.float32
+        by_cls: dict[str, list] = defaultdict(list)
+        for o in frame.objects:
+            by_cls[o.cls].append(o)
+        lamps, lamp_cols, lamp_half, lamp_rot = [], [], [], []
+        arrow_o, arrow_v = [], []
+        bones, joints, bones2d = [], [], []
+        box2d, box2d_cols, box2d_labels = [], [], []
+        for cls, objs in sorted(by_cls.items()):
+            base = f"world/ego/objects/{cls}"
+            color = colors.class_color(cls)
+            mesh_name = mesh_for(objs[0])
+            nominal = self.meshes.nominal_size(mesh_name) if mesh_name else None
+            has_mesh = mesh_name is not None and self._mesh_entity(
+                f"world/ego/meshes/{cls}", mesh_name, lambda m, c=color: m.tinted(c))
+            in3d = [o for o in objs if o.center is not None]
+            labels = [object_label(o) for o in objs]
+            if in3d:
+                centers = np.array([o.center for o in in3d], f32)
+                sizes = np.array([object_size(o, nominal) for o in in3d], f32)
+                lab = [object_label(o) for o in in3d]
+                self._row(base, "Boxes3D",
+                          # the labels are drawn above the boxes (below), not over the meshes
+                          style={"colors": [color], "show_labels": False, "radii": [0.025],
+                                 "fill_mode": "majorwireframe" if has_mesh else "solid"},
+                          centers=centers, half_sizes=sizes / 2,
+                          quaternions=np.array([yaw_quat_xyzw(o.yaw or 0.0) for o in in3d], f32), labels=lab)
+                tops = centers + np.column_stack([np.zeros((len(in3d), 2), f32), sizes[:, 2:] / 2 + LABEL_LIFT])
+                self._row(f"{base}/labels", "Points3D", style={"colors": [color], "radii": [0.02], "show_labels": True},
+                          positions=tops, labels=lab)
+                if has_mesh:
+                    self._poses(f"world/ego/meshes/{cls}", [object_placement(o, nominal) for o in in3d])
+                for o in in3d:
+                    arrow = velocity_arrow(o)
+                    if arrow is not None:
+                        arrow_o.append(arrow[0])
+                        arrow_v.append(arrow[1])
+                    for c, col in lamp_cubes(o, frame.timestamp, nominal):
+                        lamps.append(c)
+                        lamp_cols.append(col)
+                        lamp_half.append(lamp_size(o.cls) / 2)
+                        lamp_rot.append(yaw_quat_xyzw(o.yaw or 0.0))
+            for o, label in zip(objs, labels):
+                if o.box is not None:
+                    box2d.append((o.box.x1, o.box.y1, o.box.x2 - o.box.x1, o.box.y2 - o.box.y1))
+                    box2d_cols.append(color)
+                    box2d_labels.append(label)
+                if o.keypoints:
+                    bones.extend(skeleton_segments(o.keypoints, "xyz"))
+                    joints.extend(k.xyz for k in o.keypoints if k.xyz is not None and k.score >= 0.3)
+                    bones2d.extend(skeleton_segments(o.keypoints, "uv"))
+        if arrow_o:
+            self._row("world/ego/velocity", "Arrows3D", style={"colors": [colors.VELOCITY], "radii": [0.07]},
+                      origins=np.array(arrow_o, f32), vectors=np.array(arrow_v, f32))
+        if lamps:
+            half = np.repeat(np.array(lamp_half, f32)[:, None], 3, axis=1)
+            self._row("world/ego/lamps", "Boxes3D", style={"fill_mode": "solid"},
+                      centers=np.array(lamps, f32), half_sizes=half, quaternions=np.array(lamp_rot, f32),
+                      colors=np.array(lamp_cols, np.uint8))
+        if box2d:
+            b = np.array(box2d, f32)
+            self._row("world/ego/camera/image/objects", "Boxes2D", style={"radii": [1.5], "show_labels": False},
+                      half_sizes=b[:, 2:] / 2, centers=b[:, :2] + b[:, 2:] / 2,
+                      colors=np.array(box2d_cols, np.uint8), labels=box2d_labels)
+        if bones:
+            self._row("world/ego/skeletons", "LineStrips3D", style={"colors": [colors.SKELETON], "radii": [0.03]},
+                      strips=list(np.array(bones, f32)))
+            self._row("world/ego/skeletons/joints", "Points3D", style={"colors": [colors.SKELETON], "radii": [0.05]},
+                      positions=np.array(joints, f32))
+        if bones2d:
+            self._row("world/ego/camera/image/skeletons", "LineStrips2D",
+                      style={"colors": [colors.SKELETON], "radii": [1.5]}, strips=list(np.array(bones2d, f32)))
+
+    def _boxes2d(self, entity: str, items, color_of, label_of) -> None:
+        boxed = [it for it in items if it.box is not None]
+        if boxed:
+            b = np.array([(it.box.x1, it.box.y1, it.box.x2, it.box.y2) for it in boxed], np.float32)
+            self._row(entity, "Boxes2D", style={"radii": [1.5], "show_labels": False},
+                      half_sizes=(b[:, 2:] - b[:, :2]) / 2, centers=(b[:, 2:] + b[:, :2]) / 2,
+                      colors=np.array([color_of(it) for it in boxed], np.uint8),
+                      labels=[label_of(it) for it in boxed])
+
+    def _traffic_lights(self, frame) -> None:
+        f32 = np.float32
+        lights = [tl for tl in frame.traffic_lights if tl.position is not None]
+        if lights:
+            self._row("world/ego/traffic_lights", "Boxes3D",
+                      style={"show_labels": True, "fill_mode": "majorwireframe", "radii": [0.02]},
+                      centers=np.array([tl.position for tl in lights], f32),
+                      half_sizes=np.array([LIGHT_HOUSING_HALF] * len(lights), f32),
+                      colors=np.array([colors.light_color(tl.state) for tl in lights], np.uint8),
+                      labels=[light_label(tl) for tl in lights])
+            lit = [tl for tl in lights if tl.state in LIGHT_LAMP_OFFSET]
+            if lit:
+                self._row("world/ego/traffic_lights/lamp", "Ellipsoids3D", style={"fill_mode": "solid"},
+                          centers=np.array([np.add(tl.position, (-0.2, 0.0, LIGHT_LAMP_OFFSET[tl.state]))
+                                            for tl in lit], f32),
+                          half_sizes=np.array([(0.14, 0.22, 0.22)] * len(lit), f32),
+                          colors=np.array([colors.light_color(tl.state) for tl in lit], np.uint8))
+            by_state = defaultdict(list)
+            for tl in lights:
+                by_state[tl.state].append(tl)
+            for state, group in by_state.items():
+                entity = f"world/ego/meshes/traffic_light_{state}"
+                if self._mesh_entity(entity, "traffic_light", lambda m, s=state: m.signal(s)):
+                    self._poses(entity, [fixture_placement("traffic_light", tl.position) for tl in group])
+        self._boxes2d("world/ego/camera/image/traffic_lights", frame.traffic_lights,
+                      lambda t: colors.light_color(t.state), light_label)
+
+    def _signs(self, frame) -> None:
+        f32 = np.float32
+        signs = [s for s in frame.signs if s.position is not None]
+        if signs:
+            self._row("world/ego/signs", "Boxes3D",
+                      style={"show_labels": True, "fill_mode": "majorwireframe", "radii": [0.02]},
+                      centers=np.array([s.position for s in signs], f32),
+                      half_sizes=np.array([SIGN_HALF] * len(signs), f32),
+                      colors=np.array([colors.sign_color(s.kind) for s in signs], np.uint8),
+                      labels=[sign_label(s) for s in signs])
+            by_kind = defaultdict(list)
+            for s in signs:
+                by_kind[s.kind].append(s)
+            for kind, group in by_kind.items():
+                mesh = MESH_FOR_SIGN.get(kind)
+                entity = f"world/ego/meshes/sign_{kind}"
+                if mesh and self._mesh_entity(entity, mesh):
+                    self._poses(entity, [fixture_placement(mesh, s.position) for s in group])
+        self._boxes2d("world/ego/camera/image/signs", frame.signs, lambda s: colors.sign_color(s.kind), sign_label)
+
+    def _points(self, frame) -> None:
+        for name, path in self.run.file_paths(frame).items():
+            if path.suffix.lower() != ".ply":
+                continue
+            try:
+                xyz, rgb = read_ply_points(path)
+            except (ValueError, KeyError, OSError):
+                continue
+            fields = {"positions": xyz}
+            if rgb is not None:
+                fields["colors"] = rgb
+            self._row(f"world/ego/points/{name}", "Points3D", style={"radii": [0.04]}, **fields)
+
+    def _debug(self, frame) -> None:
+        rr = self.rr
+        for name, path in self.run.debug_paths(frame).items():
+            enc = encode_image(path, "keep" if self.image_format != "none" else "none")
+            if enc is not None:
+                self.rec.log(f"debug/{name}", rr.EncodedImage(contents=enc[0], media_type=enc[1]))
+
+    def finish(self) -> None:
+        self.flush()
+        if len(self.path) >= 2:
+            self.rec.log("world/ego_path", self.rr.LineStrips3D([self.path], colors=[colors.EGO_PATH], radii=0.05),
+                         static=True)
+
+
+def frame_rate(run: RunFolder, sample: int = 20) -> float | None:
+    """Frames per second from the first timestamps (for the time panel's playback)."""
+    t = [run[i].timestamp for i in range(min(sample, len(run)))]
+    dt = np.diff(t)
+    dt = dt[dt > 0]
+    return float(round(1.0 / np.median(dt), 3)) if len(dt) else None
+
+
+def debug_names(run: RunFolder, sample: int = 5) -> list[str]:
+    """Debug image names in the first frames (for the blueprint's tabs)."""
+    names: list[str] = []
+    for i in range(min(sample, len(run))):
+        for n in run[i].debug:
+            if n not in names:
+                names.append(n)
+    return names
+
+
+def record_run(run_dir: str | Path, out_rrd: str | Path, *, frames_dir: str | None = None,
+               image_format: str = "jpeg", limit: int | None = None, play_state: str | None = None,
+               panels: str = "collapsed", recording_id: str | None = None) -> RecordingStats:
+    """Write a run folder as a ``.rrd`` recording with its blueprint; returns sizes and times."""
+    rr = _rr()
+    run = RunFolder(run_dir, frames_dir)
+    out = Path(out_rrd)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.tmp")
+    t0 = time.perf_counter()
+    try:
+        rec = rr.RecordingStream(APP_ID, recording_id=recording_id or f"twin-{run.name}", send_properties=False)
+        rec.save(tmp, default_blueprint=blueprint(debug_names(run), play_state=play_state, panels=panels,
+                                                  fps=frame_rate(run)))
+        w = RecordingWriter(rec, run, image_format=image_format)
+        w.log_static()
+        n = len(run) if limit is None else min(limit, len(run))
+        t1 = time.perf_counter()
+        for i, frame in enumerate(run.frames()):
+            if i >= n:
+                break
+            w.log_frame(frame)
+        w.finish()
+        t_frames = time.perf_counter() - t1
+        rec.flush()
+        rec.disconnect()
+        del rec
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)
+    seconds = time.perf_counter() - t0
+    return RecordingStats(out, w.frames, seconds, t_frames, out.stat().st_size)
+
+
+def write_recording(run_dir: str | Path, out_rrd: str | Path | None = None, **kwargs) -> Path:
+    """Write ``run_dir`` as a Rerun recording (default ``RUN_DIR/twin.rrd``); returns its path.
+    Keyword arguments as for :func:`record_run`."""
+    out = Path(out_rrd) if out_rrd is not None else Path(run_dir) / "twin.rrd"
+    return record_run(run_dir, out, **kwargs).path
+
+
+def open_commands(rrd: str | Path, run_dir: str | Path | None = None) -> list[str]:
+    """The commands that open a recording natively, in the browser, and the run in Viser."""
+    lines = [f"rerun {rrd}", f"rerun --serve-web {rrd}"]
+    if run_dir is not None:
+        lines.append(f"twin view {run_dir} --viser")
+    return lines
+
+
+def rerun_command() -> list[str]:
+    """The rerun viewer binary of the installed wheel (not a wrapper script, so that
+    stopping the process stops the server)."""
+    import importlib.util
+
+    spec = importlib.util.find_spec("rerun_cli")
+    if spec is not None and spec.origin:
+        exe = Path(spec.origin).parent / ("rerun.exe" if sys.platform.startswith("win") else "rerun")
+        if exe.is_file():
+            return [str(exe)]
+    exe = shutil.which("rerun")
+    return [exe] if exe else [sys.executable, "-m", "rerun"]
+
+
+def serve_web(rrd: str | Path, *, host: str = "127.0.0.1", web_port: int = 9090, grpc_port: int = 9876,
+              wait: bool = True) -> subprocess.Popen:
+    """Serve a recording with the web viewer of the rerun wheel (``rerun --serve-web``)."""
+    cmd = rerun_command() + ["--serve-web", str(rrd), "--bind", host, "--web-viewer-port", str(web_port),
+                             "--port", str(grpc_port)]
+    proc = subprocess.Popen(cmd)
+    if wait:
+        import signal
+
+        previous = signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # stop the server on SIGTERM too
+        try:
+            proc.wait()
+        except KeyboardInterrupt:
+            pass
+        finally:
+            signal.signal(signal.SIGTERM, previous)
+            if proc.poll() is None:
+                proc.terminate()
+                try:
+                    proc.wait(10)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+    return proc
+
+
+def has_display() -> bool:
+    return sys.platform in ("darwin", "win32") or bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def write_recording_and_print(run_dir: str | Path, out_rrd: str | Path, **kwargs) -> Path:
+    """Write the recording and print where it is and the commands that open it (the end
+    of ``twin demo``)."""
+    stats = record_run(run_dir, out_rrd, **kwargs)
+    print(f"recording: {stats.path} ({stats.frames} frames, {stats.bytes / 2**20:.1f} MiB)")
+    print("open it with:")
+    for line in open_commands(stats.path, run_dir):
+        print(f"  {line}")
+    return stats.path
+
+
+def view(run_dir: str | Path, *, save: str | Path | None = None, serve: bool = False, host: str = "127.0.0.1",
+         port: int | None = None, frames_dir: str | None = None, image_format: str = "jpeg") -> int:
+    """``twin view RUN_DIR --rerun``: write the recording (``--save FILE`` or RUN_DIR/twin.rrd),
+    then serve it to the browser (``--serve``), open the native viewer (with a display),
+    or print the commands that open it."""
+    out = Path(save) if save else Path(run_dir) / "twin.rrd"
+    stats = record_run(run_dir, out, frames_dir=frames_dir, image_format=image_format)
+    print(f"wrote {out}: {stats.frames} frames, {stats.bytes / 2**20:.1f} MiB "
+          f"({stats.kib_per_frame:.1f} KiB/frame), {stats.ms_per_frame:.1f} ms/frame")
+    if serve:
+        web_port = port or 9090
+        print(f"serving the Rerun web viewer at http://{host}:{web_port}  (Ctrl-C to stop)", flush=True)
+        proc = serve_web(out, host=host, web_port=web_port, wait=True)
+        return 0 if proc.returncode in (0, None, -15) else proc.returncode
+    if save is None and has_display():
+        return subprocess.call(rerun_command() + [str(out)])
+    print("open it with:")
+    for line in open_commands(out, run_dir):
+        print(f"  {line}")
+    return 0

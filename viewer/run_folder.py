@@ -1,0 +1,748 @@
+"""What both viewers read from disk, and the scene quantities they derive from it.
+
+The scene JSON is the only contract: this module reads a run folder (``frames/`` written
+by ``twin run``, or the ``truth/`` folder of a ``twin synth`` sequence), resolves image
+paths, integrates the ego's odometry into a world pose, loads the class meshes of
+``assets/meshes`` and turns scene fields into drawable pieces (dashed lane strips, lamp
+cubes, labels, skeletons). Nothing here imports stage code.
+
+Frames: ego frame (x forward, y left, z up, m); the world frame is the ego frame of the
+first frame, Z up, with the ego moved by its logged speed and yaw rate.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import struct
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from twin.errors import InputError
+from twin.schema import Frame, Keypoint, Lane, Object, load_frame
+
+from . import colors
+
+FRAME_DIRS = ("frames", "truth")
+
+
+# ------------------------------------------------------------------------ run folder --
+class RunFolder:
+    """A run folder: ``RUN/frames/NNNNNN.json`` (or ``RUN/truth/`` of a synthetic
+    sequence, or any ``frames_dir`` inside RUN). Image and debug paths in a frame are
+    absolute or relative to RUN."""
+
+    def __init__(self, path: str | Path, frames_dir: str | None = None) -> None:
+        self.root = Path(path)
+        if not self.root.is_dir():
+            raise InputError(f"no such run folder: {self.root}")
+        if frames_dir is None:
+            for name in FRAME_DIRS:
+                if any((self.root / name).glob("*.json")):
+                    frames_dir = name
+                    break
+            else:
+                raise InputError(f"{self.root} holds no frames (looked for {' or '.join(d + '/*.json' for d in FRAME_DIRS)})")
+        self.frames_dir = self.root / frames_dir
+        self.paths = sorted(p for p in self.frames_dir.glob("*.json") if not p.name.startswith("."))
+        if not self.paths:
+            raise InputError(f"no frames in {self.frames_dir}")
+        self._cache: dict[int, Frame] = {}
+
+    def __len__(self) -> int:
+        return len(self.paths)
+
+    def __getitem__(self, i: int) -> Frame:
+        """The i-th frame file (position in the folder, not ``Frame.index``)."""
+        f = self._cache.get(i)
+        if f is None:
+            try:
+                f = load_frame(self.paths[i])
+            except ValueError as e:
+                raise InputError(f"{self.paths[i]} is not a valid scene frame: {str(e).splitlines()[0]}") from None
+            self._cache[i] = f
+        return f
+
+    def __iter__(self) -> Iterator[Frame]:
+        for i in range(len(self)):
+            yield self[i]
+
+    def frames(self, keep: bool = False) -> Iterator[Frame]:
+        """Frames in order; with ``keep`` False they are not cached (long runs)."""
+        for i, p in enumerate(self.paths):
+            yield self._cache.get(i) or (self[i] if keep else load_frame(p))
+
+    def resolve(self, path: str | None) -> Path | None:
+        if not path:
+            return None
+        p = Path(path)
+        return p if p.is_absolute() else self.root / p
+
+    def image_path(self, frame: Frame) -> Path | None:
+        p = self.resolve(frame.image)
+        return p if p is not None and p.is_file() else None
+
+    def debug_paths(self, frame: Frame) -> dict[str, Path]:
+        out = {}
+        for name, rel in frame.debug.items():
+            p = self.resolve(rel)
+            if p is not None and p.is_file():
+                out[name] = p
+        return out
+
+    def file_paths(self, frame: Frame) -> dict[str, Path]:
+        """Side files of the frame (``Frame.files``: e.g. ``stereo/points`` point clouds)."""
+        out = {}
+        for name, rel in (getattr(frame, "files", None) or {}).items():
+            p = self.resolve(rel)
+            if p is not None and p.is_file():
+                out[name] = p
+        return out
+
+    @cached_property
+    def run_json(self) -> dict:
+        p = self.root / "run.json"
+        try:
+            return json.loads(p.read_text()) if p.is_file() else {}
+        except json.JSONDecodeError:
+            return {}
+
+    @property
+    def name(self) -> str:
+        return self.root.resolve().name
+
+
+_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "<i2", "int16": "<i2",
+              "ushort": "<u2", "uint16": "<u2", "int": "<i4", "int32": "<i4", "uint": "<u4", "uint32": "<u4",
+              "float": "<f4", "float32": "<f4", "double": "<f8", "float64": "<f8"}
+
+
+def read_ply_points(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
+    """Points ``(N, 3)`` float32 and colours ``(N, 3)`` uint8 (or None) of a binary
+    little-endian PLY point cloud (the stereo stage's ``files/stereo/points``)."""
+    data = Path(path).read_bytes()
+    end = data.find(b"end_header")
+    if not data.startswith(b"ply") or end < 0:
+        raise ValueError(f"{path} is not a PLY file")
+    header = data[:end].decode("ascii", "replace").splitlines()
+    body = data[data.index(b"\n", end) + 1:]
+    if not any(line.startswith("format binary_little_endian") for line in header):
+        raise ValueError(f"{path}: only binary little-endian PLY is read")
+    count, fields, in_vertex = 0, [], False
+    for line in header:
+        parts = line.split()
+        if parts[:1] == ["element"]:
+            in_vertex = parts[1] == "vertex"
+            if in_vertex:
+                count = int(parts[2])
+        elif parts[:1] == ["property"] and in_vertex:
+            if parts[1] == "list":
+                raise ValueError(f"{path}: list properties in vertices are not supported")
+            fields.append((parts[2], _PLY_TYPES[parts[1]]))
+    v = np.frombuffer(body, np.dtype(fields), count)
+    xyz = np.column_stack([v["x"], v["y"], v["z"]]).astype(np.float32)
+    names = v.dtype.names
+    rgb = np.column_stack([v["red"], v["green"], v["blue"]]).astype(np.uint8) if "red" in names else None
+    return xyz, rgb
+
+
+# ---------------------------------------------------------------------- ego odometry --
+@dataclass
+class EgoPose:
+    x: float = 0.0
+    y: float = 0.0
+    yaw: float = 0.0
+    odometer: float = 0.0  # distance travelled since the first frame, m
+
+    @property
+    def translation(self) -> tuple[float, float, float]:
+        return (self.x, self.y, 0.0)
+
+
+@dataclass
+class Odometry:
+    """Integrates the ego's speed and yaw rate (midpoint rule) into a world pose.
+    Frames without speed leave the ego where it is."""
+
+    pose: EgoPose = field(default_factory=EgoPose)
+    _last: tuple[float, float, float] | None = None  # timestamp, speed, yaw rate
+
+    def step(self, frame: Frame) -> EgoPose:
+        v = frame.ego.speed
+        w = frame.ego.yaw_rate
+        if self._last is not None:
+            t0, v0, w0 = self._last
+            dt = max(0.0, frame.timestamp - t0)
+            vm = v0 if v is None else (v if v0 is None else 0.5 * (v0 + v))
+            wm = w0 if w is None else (w if w0 is None else 0.5 * (w0 + w))
+            vm, wm = vm or 0.0, wm or 0.0
+            p = self.pose
+            heading = p.yaw + 0.5 * wm * dt
+            self.pose = EgoPose(p.x + vm * dt * math.cos(heading), p.y + vm * dt * math.sin(heading),
+                                p.yaw + wm * dt, p.odometer + abs(vm) * dt)
+        self._last = (frame.timestamp, v, w)
+        return self.pose
+
+
+def ego_poses(frames) -> list[EgoPose]:
+    odo = Odometry()
+    return [odo.step(f) for f in frames]
+
+
+# the viewers' default eye, in the ego frame: behind, above and a little left of the ego
+FOLLOW_EYE = ((-12.0, 5.0, 7.0), (18.0, 0.0, 0.0))  # position, look-at target
+LABEL_LIFT = 0.5  # m between a box's top and its label
+
+
+# ------------------------------------------------------------------------- rotations --
+def yaw_quat_xyzw(yaw: float) -> tuple[float, float, float, float]:
+    return (0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2))
+
+
+def yaw_quat_wxyz(yaw: float) -> tuple[float, float, float, float]:
+    return (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
+
+
+def rot_z(yaw: float) -> np.ndarray:
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def mat_to_quat_xyzw(R: np.ndarray) -> tuple[float, float, float, float]:
+    """Unit quaternion of a rotation matrix (Shepperd's method)."""
+    m = np.asarray(R, dtype=np.float64)
+    tr = m[0, 0] + m[1, 1] + m[2, 2]
+    if tr > 0:
+        s = math.sqrt(tr + 1.0) * 2
+        q = (0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s)
+    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+        s = math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2]) * 2
+        q = ((m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s)
+    elif m[1, 1] > m[2, 2]:
+        s = math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2]) * 2
+        q = ((m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s)
+    else:
+        s = math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1]) * 2
+        q = ((m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s)
+    w, x, y, z = q
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    return (x / n, y / n, z / n, w / n)
+
+
+# ---------------------------------------------------------------------------- meshes --
+MESH_FOR_CLASS = {"car": "car", "truck": "truck", "bus": "bus", "motorcycle": "motorcycle",
+                  "bicycle": "bicycle", "person": "pedestrian", "traffic_light": "traffic_light",
+                  "stop_sign": "stop_sign", "cone": "cone"}
+MESH_FOR_SIGN = {"stop": "stop_sign", "speed_limit": "speed_limit_sign"}
+# point of a fixture mesh that the scene's ``position`` names: traffic-light housing
+# centre, sign plate centre (mesh frame, m; see assets/make_meshes.py)
+FIXTURE_ANCHORS = {"traffic_light": (-0.25, 0.0, 3.85), "stop_sign": (-0.045, 0.0, 1.825),
+                   "speed_limit_sign": (-0.045, 0.0, 1.825)}
+# lamp-disc colours of the traffic-light mesh (top to bottom) and the state each shows
+_SIGNAL_DISCS = {"red": (235, 20, 20), "yellow": (255, 175, 0), "green": (20, 200, 80)}
+VEHICLES = ("car", "truck", "bus", "motorcycle")
+
+
+def default_mesh_dir() -> Path:
+    env = os.environ.get("TWIN_MESHES")
+    return Path(env) if env else Path(__file__).resolve().parents[1] / "assets" / "meshes"
+
+
+@dataclass
+class MeshData:
+    """Triangle mesh with per-vertex colours, z up, standing on z = 0."""
+
+    vertices: np.ndarray  # (N, 3) float32
+    faces: np.ndarray  # (M, 3) uint32
+    colors: np.ndarray  # (N, 4) uint8
+    normals: np.ndarray | None = None  # (N, 3) float32
+    nominal_size: tuple[float, float, float] = (1.0, 1.0, 1.0)
+
+    def tinted(self, rgb: colors.RGB) -> "MeshData":
+        """Body panels (the neutral grey of the asset generator) painted ``rgb``."""
+        c = self.colors.copy()
+        body = np.all(c[:, :3] == np.array(colors.MESH_BODY_GREY, dtype=np.uint8), axis=1)
+        c[body, :3] = rgb
+        return MeshData(self.vertices, self.faces, c, self.normals, self.nominal_size)
+
+    def signal(self, state: str) -> "MeshData":
+        """Traffic-light mesh with only the lamp of ``state`` lit (all dark for off/unknown)."""
+        c = self.colors.copy()
+        for name, disc in _SIGNAL_DISCS.items():
+            sel = np.all(c[:, :3] == np.array(disc, dtype=np.uint8), axis=1)
+            if name == state:
+                c[sel, :3] = colors.light_color(name)
+            else:
+                c[sel, :3] = (np.array(disc) * 0.18 + 20).astype(np.uint8)
+        return MeshData(self.vertices, self.faces, c, self.normals, self.nominal_size)
+
+    def to_glb(self) -> bytes:
+        return write_glb(self.vertices, self.faces, self.colors, self.normals)
+
+
+_GLTF_DTYPES = {5120: np.int8, 5121: np.uint8, 5122: np.int16, 5123: np.uint16, 5125: np.uint32, 5126: np.float32}
+_GLTF_WIDTH = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4}
+
+
+def read_glb(data: bytes) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """Vertices, faces, RGBA uint8 colours and normals of the triangle primitives of a
+    binary glTF (node transforms ignored: the asset meshes are stored in place). A small
+    reader, so the viewers do not pay for importing a mesh library."""
+    magic, _version, _length = struct.unpack_from("<4sII", data, 0)
+    if magic != b"glTF":
+        raise ValueError("not a binary glTF file")
+    off, doc, binary = 12, None, b""
+    while off < len(data):
+        clen, ctype = struct.unpack_from("<I4s", data, off)
+        chunk = data[off + 8: off + 8 + clen]
+        if ctype == b"JSON":
+            doc = json.loads(chunk)
+        elif ctype == b"BIN\x00":
+            binary = chunk
+        off += 8 + clen
+    if doc is None:
+        raise ValueError("binary glTF without a JSON chunk")
+
+    def accessor(i: int) -> np.ndarray:
+        acc = doc["accessors"][i]
+        view = doc["bufferViews"][acc["bufferView"]]
+        dt = np.dtype(_GLTF_DTYPES[acc["componentType"]])
+        width = _GLTF_WIDTH[acc["type"]]
+        start = view.get("byteOffset", 0) + acc.get("byteOffset", 0)
+        stride = view.get("byteStride", dt.itemsize * width)
+        count = acc["count"]
+        if stride == dt.itemsize * width:
+            arr = np.frombuffer(binary, dt, count * width, start).reshape(count, width)
+        else:
+            raw = np.frombuffer(binary, np.uint8, stride * (count - 1) + dt.itemsize * width, start)
+            arr = np.lib.stride_tricks.as_strided(raw, (count, dt.itemsize * width), (stride, 1)).copy().view(dt)
+        return arr.reshape(count, width)
+
+    verts, faces, cols, norms, base = [], [], [], [], 0
+    for mesh in doc.get("meshes", []):
+        for prim in mesh["primitives"]:
+            if prim.get("mode", 4) != 4:
+                continue
+            v = accessor(prim["attributes"]["POSITION"]).astype(np.float32)
+            f = (accessor(prim["indices"]).reshape(-1, 3).astype(np.uint32) if "indices" in prim
+                 else np.arange(len(v), dtype=np.uint32).reshape(-1, 3))
+            a = prim["attributes"]
+            if "COLOR_0" in a:
+                c = accessor(a["COLOR_0"])
+                if c.dtype != np.uint8:
+                    c = np.clip(np.round(c.astype(np.float64) * (255 if c.dtype == np.float32 else 255 / 65535)), 0, 255)
+                c = c.astype(np.uint8)
+                if c.shape[1] == 3:
+                    c = np.column_stack([c, np.full(len(c), 255, np.uint8)])
+            else:
+                c = np.full((len(v), 4), 200, np.uint8)
+            n = accessor(a["NORMAL"]).astype(np.float32) if "NORMAL" in a else None
+            verts.append(v)
+            faces.append(f + base)
+            cols.append(c)
+            norms.append(n)
+            base += len(v)
+    if not verts:
+        raise ValueError("binary glTF without triangles")
+    normals = np.vstack(norms) if all(n is not None for n in norms) else None
+    return np.vstack(verts), np.vstack(faces), np.vstack(cols), normals
+
+
+def write_glb(vertices: np.ndarray, faces: np.ndarray, colors_rgba: np.ndarray,
+              normals: np.ndarray | None = None) -> bytes:
+    """A binary glTF with one triangle mesh (positions, normals, vertex colours)."""
+    v = np.ascontiguousarray(vertices, np.float32)
+    f = np.ascontiguousarray(faces, np.uint32).ravel()
+    c = np.ascontiguousarray(colors_rgba, np.uint8)
+    parts = [(f.tobytes(), 34963), (v.tobytes(), 34962), (c.tobytes(), 34962)]
+    if normals is not None:
+        parts.append((np.ascontiguousarray(normals, np.float32).tobytes(), 34962))
+    views, blob = [], b""
+    for raw, target in parts:
+        views.append({"buffer": 0, "byteOffset": len(blob), "byteLength": len(raw), "target": target})
+        blob += raw + b"\x00" * (-len(raw) % 4)
+    accessors = [
+        {"bufferView": 0, "componentType": 5125, "count": int(f.size), "type": "SCALAR"},
+        {"bufferView": 1, "componentType": 5126, "count": len(v), "type": "VEC3",
+         "min": v.min(axis=0).tolist(), "max": v.max(axis=0).tolist()},
+        {"bufferView": 2, "componentType": 5121, "normalized": True, "count": len(c), "type": "VEC4"},
+    ]
+    attributes = {"POSITION": 1, "COLOR_0": 2}
+    if normals is not None:
+        accessors.append({"bufferView": 3, "componentType": 5126, "count": len(v), "type": "VEC3"})
+        attributes["NORMAL"] = 3
+    doc = {"asset": {"version": "2.0", "generator": "twin.viewer"}, "scene": 0, "scenes": [{"nodes": [0]}],
+           "nodes": [{"mesh": 0}], "meshes": [{"primitives": [{"attributes": attributes, "indices": 0, "mode": 4}]}],
+           "materials": [], "buffers": [{"byteLength": len(blob)}], "bufferViews": views, "accessors": accessors}
+    del doc["materials"]
+    js = json.dumps(doc, separators=(",", ":")).encode()
+    js += b" " * (-len(js) % 4)
+    total = 12 + 8 + len(js) + 8 + len(blob)
+    return (struct.pack("<4sII", b"glTF", 2, total) + struct.pack("<I4s", len(js), b"JSON") + js
+            + struct.pack("<I4s", len(blob), b"BIN\x00") + blob)
+
+
+class MeshLibrary:
+    """The class meshes of ``assets/meshes`` (manifest + GLB); absent meshes give None,
+    so viewers fall back to boxes."""
+
+    def __init__(self, folder: str | Path | None = None) -> None:
+        self.folder = Path(folder) if folder else default_mesh_dir()
+        self._cache: dict[str, MeshData | None] = {}
+        try:
+            self.manifest = json.loads((self.folder / "manifest.json").read_text()).get("classes", {})
+        except (OSError, json.JSONDecodeError):
+            self.manifest = {}
+
+    @property
+    def available(self) -> bool:
+        return bool(self.manifest)
+
+    def nominal_size(self, name: str) -> tuple[float, float, float] | None:
+        entry = self.manifest.get(name)
+        return tuple(entry["size"]) if entry and "size" in entry else None
+
+    def get(self, name: str | None) -> MeshData | None:
+        if name is None:
+            return None
+        if name not in self._cache:
+            self._cache[name] = self._load(name)
+        return self._cache[name]
+
+    def _load(self, name: str) -> MeshData | None:
+        entry = self.manifest.get(name)
+        if not entry:
+            return None
+        path = self.folder / entry.get("file", f"{name}.glb")
+        if not path.is_file():
+            return None
+        try:
+            v, f, c, n = read_glb(path.read_bytes())
+        except (ValueError, KeyError, IndexError, struct.error):
+            return None
+        if n is None:  # flat normals from the faces (the asset meshes share no vertices)
+            fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+            n = np.zeros_like(v)
+            np.add.at(n, f.ravel(), np.repeat(fn, 3, axis=0))
+            n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        return MeshData(v, f, c, n.astype(np.float32), tuple(entry.get("size", (1, 1, 1))))
+
+
+def mesh_for(obj: Object) -> str | None:
+    return MESH_FOR_CLASS.get(obj.cls)
+
+
+@dataclass
+class Placement:
+    """Pose of a mesh instance in the ego frame."""
+
+    translation: tuple[float, float, float]
+    yaw: float
+    scale: tuple[float, float, float]
+
+
+def object_size(obj: Object, nominal: tuple[float, float, float] | None) -> tuple[float, float, float]:
+    if obj.size is not None and all(s > 0 for s in obj.size):
+        return tuple(obj.size)
+    return nominal or (1.0, 1.0, 1.0)
+
+
+def object_placement(obj: Object, nominal: tuple[float, float, float] | None) -> Placement | None:
+    """Mesh pose for an object: the mesh (origin at its ground centre) stretched to the
+    object's box, yawed, standing on the bottom face of the box."""
+    if obj.center is None:
+        return None
+    L, W, H = object_size(obj, nominal)
+    n = nominal or (L, W, H)
+    cx, cy, cz = obj.center
+    return Placement((cx, cy, cz - H / 2), obj.yaw or 0.0, (L / n[0], W / n[1], H / n[2]))
+
+
+def fixture_placement(mesh: str, position: list[float] | None) -> Placement | None:
+    """Pose of a traffic-light or sign mesh whose anchor (housing / plate centre) sits at
+    ``position``; the pole is stretched so the mesh still stands on the ground. They face
+    the ego (-x) unrotated."""
+    if position is None:
+        return None
+    ax, ay, az = FIXTURE_ANCHORS.get(mesh, (0.0, 0.0, 0.0))
+    px, py, pz = position
+    sz = min(3.0, max(0.3, pz / az)) if az > 0 and pz > 0 else 1.0
+    return Placement((px - ax, py - ay, pz - az * sz), 0.0, (1.0, 1.0, sz))
+
+
+def box_corners(center, size, yaw) -> np.ndarray:
+    """The 8 corners of a yawed box, (8, 3)."""
+    L, W, H = size
+    s = np.array([[sx, sy, sz] for sx in (-0.5, 0.5) for sy in (-0.5, 0.5) for sz in (-0.5, 0.5)])
+    return (s * [L, W, H]) @ rot_z(yaw).T + np.asarray(center)
+
+
+# -------------------------------------------------------------------- derived pieces --
+def is_moving(obj: Object, threshold: float = 0.5) -> bool:
+    if obj.motion in ("parked", "stopped"):
+        return False
+    speed = obj.speed if obj.speed is not None else (
+        float(np.hypot(obj.velocity[0], obj.velocity[1])) if obj.velocity is not None else None)
+    return obj.motion == "moving" or (speed is not None and speed > threshold)
+
+
+def velocity_arrow(obj: Object, horizon: float = 1.0) -> tuple[np.ndarray, np.ndarray] | None:
+    """Origin (top centre of the box) and vector (where the object is in ``horizon`` s)."""
+    if obj.center is None or not is_moving(obj):
+        return None
+    if obj.velocity is not None:
+        v = np.array([obj.velocity[0], obj.velocity[1], 0.0])
+    elif obj.speed is not None:
+        yaw = obj.yaw or 0.0
+        v = obj.speed * np.array([math.cos(yaw), math.sin(yaw), 0.0])
+    else:
+        return None
+    if not np.linalg.norm(v) > 0.05:
+        return None
+    h = obj.size[2] if obj.size else 1.5
+    origin = np.array([obj.center[0], obj.center[1], obj.center[2] + h / 2 + 0.25])
+    return origin, v * horizon
+
+
+BLINK_PERIOD = 0.7  # s; indicators flash at ~1.4 Hz
+
+
+def indicator_lit(t: float) -> bool:
+    """Indicator lamps are on for the first half of each blink period."""
+    return ((t + 1e-6) / BLINK_PERIOD) % 1.0 < 0.5
+
+
+LAMP_SLOTS = ("brake_left", "brake_right", "rear_left", "rear_right", "front_left", "front_right")
+
+
+def lamp_offsets(size: tuple[float, float, float]) -> dict[str, tuple[float, float, float]]:
+    """Lamp positions in the object frame (origin at the box centre)."""
+    L, W, H = size
+    zb = -H / 2 + min(0.9, 0.55 * H)  # brake lamps about waist height
+    zi = -H / 2 + min(0.8, 0.5 * H)
+    x_r, x_f, y = -L / 2 - 0.06, L / 2 + 0.06, W / 2
+    return {"brake_left": (x_r, 0.3 * y, zb), "brake_right": (x_r, -0.3 * y, zb),
+            "rear_left": (x_r, 0.85 * y, zi), "rear_right": (x_r, -0.85 * y, zi),
+            "front_left": (x_f, 0.85 * y, zi), "front_right": (x_f, -0.85 * y, zi)}
+
+
+def lamps_lit(obj: Object, t: float) -> dict[str, bool]:
+    """Which lamp slots are lit now (brake on; indicators blinking)."""
+    brake = obj.brake == "on"
+    blink = indicator_lit(t)
+    left = blink and obj.indicator in ("left", "hazard")
+    right = blink and obj.indicator in ("right", "hazard")
+    return {"brake_left": brake, "brake_right": brake, "rear_left": left, "front_left": left,
+            "rear_right": right, "front_right": right}
+
+
+def lamp_cubes(obj: Object, t: float, nominal=None) -> list[tuple[np.ndarray, colors.RGB]]:
+    """Lit lamps of a vehicle as (ego-frame centre, colour)."""
+    if obj.cls not in VEHICLES or obj.center is None:
+        return []
+    size = object_size(obj, nominal)
+    R = rot_z(obj.yaw or 0.0)
+    offs = lamp_offsets(size)
+    out = []
+    for slot, lit in lamps_lit(obj, t).items():
+        if lit:
+            c = colors.BRAKE_LIT if slot.startswith("brake") else colors.INDICATOR_LIT
+            out.append((R @ np.array(offs[slot]) + np.asarray(obj.center), c))
+    return out
+
+
+def lamp_size(obj_cls: str) -> float:
+    return 0.16 if obj_cls == "motorcycle" else 0.3
+
+
+def object_label(obj: Object) -> str:
+    tid = f"#{obj.track_id}" if obj.track_id is not None else "#?"
+    parts = [f"{obj.cls} {tid}"]
+    if obj.speed is not None:
+        parts.append(f"{obj.speed:.1f} m/s")
+    elif obj.motion != "unknown":
+        parts.append(obj.motion)
+    return " ".join(parts)
+
+
+ARROW_GLYPHS = {"left": " ←", "right": " →", "straight": " ↑"}
+
+
+def light_label(tl) -> str:
+    s = f"light {tl.state}{ARROW_GLYPHS.get(tl.arrow, '')}"
+    if tl.flashing:
+        s += " (flashing)"
+    if tl.track_id is not None:
+        s += f" #{tl.track_id}"
+    return s
+
+
+def sign_label(sign) -> str:
+    if sign.kind == "speed_limit":
+        v = f"{sign.value:g}" if sign.value is not None else "?"
+        unit = f" {sign.unit}" if sign.unit != "unknown" else ""
+        return f"speed limit {v}{unit}"
+    if sign.kind == "stop":
+        return "STOP"
+    if sign.kind == "speed_bump":
+        return "speed bump"
+    return sign.text or sign.kind
+
+
+def object_info(obj: Object) -> str:
+    """Markdown for the info panel."""
+    def fmt(v, unit=""):
+        if v is None:
+            return "–"
+        if isinstance(v, (list, tuple)):
+            return "(" + ", ".join(f"{x:.2f}" for x in v) + ")" + unit
+        return f"{v:.2f}{unit}" if isinstance(v, float) else f"{v}{unit}"
+
+    rows = [("class", f"{obj.cls}" + (f" / {obj.subclass}" if obj.subclass != "unknown" else "")),
+            ("track", fmt(obj.track_id)), ("score", fmt(obj.score)),
+            ("centre", fmt(obj.center, " m")), ("size", fmt(obj.size, " m")),
+            ("yaw", fmt(obj.yaw, " rad")), ("speed", fmt(obj.speed, " m/s")),
+            ("motion", obj.motion), ("brake", obj.brake), ("indicator", obj.indicator),
+            ("3D confidence", fmt(obj.confidence))]
+    if obj.center is not None:
+        rows.insert(4, ("distance", fmt(float(np.hypot(obj.center[0], obj.center[1])), " m")))
+    return "\n".join(f"- **{k}**: {v}" for k, v in rows)
+
+
+# lanes ---------------------------------------------------------------------------------
+DASH_LENGTH = 3.0  # m of paint
+DASH_GAP = 6.0  # m between dashes
+DOUBLE_OFFSET = 0.12  # m either side of the centre line
+
+
+def _resample(points: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:
+    """Polyline resampled every ``step`` m; returns points and their arc length."""
+    seg = np.linalg.norm(np.diff(points[:, :2], axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    if s[-1] <= 0:
+        return points[:1], s[:1]
+    ss = np.unique(np.concatenate([np.arange(0.0, s[-1], step), [s[-1]]]))
+    pts = np.column_stack([np.interp(ss, s, points[:, k]) for k in range(3)])
+    return pts, ss
+
+
+def offset_polyline(points: np.ndarray, d: float) -> np.ndarray:
+    """The polyline moved ``d`` m to its left (in the ground plane)."""
+    if len(points) < 2:
+        return points
+    t = np.gradient(points[:, :2], axis=0)
+    n = np.linalg.norm(t, axis=1, keepdims=True)
+    t = t / np.where(n > 0, n, 1)
+    normal = np.column_stack([-t[:, 1], t[:, 0], np.zeros(len(t))])
+    return points + d * normal
+
+
+def dash_strips(points: np.ndarray, station0: float) -> list[np.ndarray]:
+    """Cut a polyline into dashes. ``station0`` is the world arc length of its first point,
+    so the paint stays put on the road while the ego drives along."""
+    pts, s = _resample(points, 0.5)
+    if len(pts) < 2:
+        return []
+    period = DASH_LENGTH + DASH_GAP
+    first = math.floor((station0 + s[0]) / period) * period - station0
+    strips = []
+    a = first
+    while a < s[-1]:
+        b = a + DASH_LENGTH
+        lo, hi = max(a, s[0]), min(b, s[-1])
+        if hi - lo > 0.2:
+            ss = np.concatenate([[lo], s[(s > lo) & (s < hi)], [hi]])
+            strips.append(np.column_stack([np.interp(ss, s, pts[:, k]) for k in range(3)]))
+        a += period
+    return strips
+
+
+def lane_strips(lane: Lane, odometer: float = 0.0) -> list[np.ndarray]:
+    """Polylines to draw for a lane line: one for solid, two for double, dashes for dashed."""
+    pts = np.asarray(lane.points, dtype=np.float64).reshape(-1, 3)
+    if len(pts) < 2:
+        return []
+    if lane.style == "double":
+        return [offset_polyline(pts, DOUBLE_OFFSET), offset_polyline(pts, -DOUBLE_OFFSET)]
+    if lane.style == "dashed":
+        return dash_strips(pts, odometer + float(pts[0, 0]))
+    return [pts]
+
+
+def ribbon(strip: np.ndarray, width: float, z: float = 0.02) -> tuple[np.ndarray, np.ndarray]:
+    """A flat ribbon (vertices, triangle faces) of ``width`` m along a polyline."""
+    strip = np.asarray(strip, dtype=np.float64)
+    left = offset_polyline(strip, width / 2)
+    right = offset_polyline(strip, -width / 2)
+    n = len(strip)
+    v = np.empty((2 * n, 3))
+    v[0::2], v[1::2] = left, right
+    v[:, 2] = z
+    i = np.arange(n - 1) * 2
+    f = np.concatenate([np.column_stack([i, i + 1, i + 2]), np.column_stack([i + 1, i + 3, i + 2])])
+    return v.astype(np.float32), f.astype(np.uint32)
+
+
+def road_surface(lanes: list[Lane], margin: float = 0.6, z: float = 0.005,
+                 behind: float = 12.0) -> tuple[np.ndarray, np.ndarray] | None:
+    """The road between the leftmost and the rightmost lane line as a flat mesh. It is
+    carried on straight back to ``behind`` m behind the ego (lane lines are seen from a
+    few metres ahead only), so the ego does not float in front of the road."""
+    usable = [np.asarray(l.points, dtype=np.float64).reshape(-1, 3) for l in lanes if len(l.points) >= 2]
+    if len(usable) < 2:
+        return None
+    x0 = max(p[:, 0].min() for p in usable)
+    x1 = min(p[:, 0].max() for p in usable)
+    if x1 - x0 < 1.0:
+        return None
+    xs = np.linspace(x0, x1, 24)
+    ys = []
+    for p in usable:
+        order = np.argsort(p[:, 0])
+        ys.append(np.interp(xs, p[order, 0], p[order, 1]))
+    ys = np.array(ys)
+    mean = ys.mean(axis=1)
+    left, right = ys[np.argmax(mean)] + margin, ys[np.argmin(mean)] - margin
+    if x0 > -behind:  # straight on backwards, with the slope of the first metres
+        k = min(len(xs) - 1, 3)
+        dl = (left[k] - left[0]) / (xs[k] - xs[0])
+        dr = (right[k] - right[0]) / (xs[k] - xs[0])
+        xb = np.linspace(-behind, x0, 4)[:-1]
+        left = np.concatenate([left[0] + dl * (xb - x0), left])
+        right = np.concatenate([right[0] + dr * (xb - x0), right])
+        xs = np.concatenate([xb, xs])
+    n = len(xs)
+    v = np.empty((2 * n, 3))
+    v[0::2] = np.column_stack([xs, left, np.full(n, z)])
+    v[1::2] = np.column_stack([xs, right, np.full(n, z)])
+    i = np.arange(n - 1) * 2
+    f = np.concatenate([np.column_stack([i, i + 1, i + 2]), np.column_stack([i + 1, i + 3, i + 2])])
+    return v.astype(np.float32), f.astype(np.uint32)
+
+
+# pedestrians ---------------------------------------------------------------------------
+COCO_KEYPOINTS = ("nose", "left_eye", "right_eye", "left_ear", "right_ear", "left_shoulder",
+                  "right_shoulder", "left_elbow", "right_elbow", "left_wrist", "right_wrist",
+                  "left_hip", "right_hip", "left_knee", "right_knee", "left_ankle", "right_ankle")
+COCO_SKELETON = ((15, 13), (13, 11), (16, 14), (14, 12), (11, 12), (5, 11), (6, 12), (5, 6),
+                 (5, 7), (6, 8), (7, 9), (8, 10), (1, 2), (0, 1), (0, 2), (1, 3), (2, 4),
+                 (3, 5), (4, 6))
+KEYPOINT_ID = {n: i for i, n in enumerate(COCO_KEYPOINTS)}
+
+
+def skeleton_segments(keypoints: list[Keypoint], space: str = "xyz", min_score: float = 0.3) -> np.ndarray:
+    """Bones of a COCO skeleton as ``(N, 2, D)`` segments between confident keypoints
+    (D = 3 for ``xyz``, 2 for ``uv``)."""
+    pos = {}
+    for k in keypoints:
+        val = k.xyz if space == "xyz" else k.uv
+        if val is not None and k.score >= min_score and k.name in KEYPOINT_ID:
+            pos[KEYPOINT_ID[k.name]] = val
+    segs = [(pos[a], pos[b]) for a, b in COCO_SKELETON if a in pos and b in pos]
+    d = 3 if space == "xyz" else 2
+    return np.asarray(segs, dtype=np.float64).reshape(-1, 2, d)
