@@ -589,6 +589,10 @@ def screenshot_viser(run_dir: str | Path, *, frame: int | None = None, size: tup
         while not twin.server.get_clients() and time.monotonic() < end:
             time.sleep(0.2)
         browser.add_css(VISER_CSS)
+        # a loaded machine can deliver the page's own initial camera after the one set on
+        # connect: place the eye again once the page is up
+        time.sleep(2.0)
+        twin.reset_cameras()
         return browser.settle(min_wait=6.0, timeout=150.0, interval=3.0)
     finally:
         if own and browser is not None:

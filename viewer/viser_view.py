@@ -205,6 +205,11 @@ class ViserTwin:
             box.on_update(lambda _e, name=name: self._apply_layer(name))
         self.playing = False
 
+    def reset_cameras(self) -> None:
+        """Put every client's eye at the follow-ego viewpoint of the current frame."""
+        for client in self.server.get_clients().values():
+            self._on_connect(client)
+
     def _on_connect(self, client) -> None:
         if self.current >= 0:
             pose = self.poses[self.current]
