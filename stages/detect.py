@@ -34,8 +34,9 @@ class DetectConfig(StageConfig):
     score_threshold: float = 0.35
     iou: float = 0.5
     keep_other: bool = False  # keep COCO classes outside the twin's (as cls "other")
-    tile_overlap: float = 0.2  # nanodet: overlap of the square tiles that cover wide frames
-    full_frame: bool = True  # nanodet: one more squashed pass over the whole frame (large near objects)
+    tile_overlap: float = 0.25  # nanodet: overlap of the tiles that cover wide frames
+    tile_aspect: float = 1.35  # nanodet: tile width over height (3 tiles for 1242x375 instead of 5)
+    full_frame: bool = False  # nanodet: one more squashed pass over the whole frame (large near objects)
     min_height: float = 8.0  # px; smaller boxes are noise at any range that matters
 
 
@@ -147,6 +148,10 @@ class Detect(Stage):
         elif c.backend == "yolo" and not c.model:
             raise InputError("detect backend 'yolo' needs --set detect.model=PATH.onnx")
 
+    @property
+    def needs_image(self) -> bool:
+        return self._files is None  # replayed boxes need no pixels
+
     def _network(self):
         """The ONNX model, loaded on first use (replayed boxes need none)."""
         if self._net is None:
@@ -156,7 +161,7 @@ class Detect(Stage):
                     from .detectors.nanodet import DEFAULT_MODEL, NanoDet
 
                     self._net = NanoDet(c.model or DEFAULT_MODEL, tile_overlap=c.tile_overlap,
-                                        full_frame=c.full_frame)
+                                        tile_aspect=c.tile_aspect, full_frame=c.full_frame)
                 else:
                     from .detectors.yolo import YoloOnnx
 

@@ -170,6 +170,10 @@ class Lift(Stage):
     Config = LiftConfig
     requires = ("detect",)
 
+    @property
+    def needs_image(self) -> bool:
+        return False  # only debug drawings look at it
+
     def process(self, ctx: Context) -> dict:
         c = self.config
         cam = ctx.calib.camera

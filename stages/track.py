@@ -256,6 +256,10 @@ class Track(Stage):
         super().__init__(config)
         self.tracker = Tracker(self.config)
 
+    @property
+    def needs_image(self) -> bool:
+        return False  # only debug drawings look at it
+
     def process(self, ctx: Context) -> dict:
         origin = ctx.calib.camera.t[:2]
         objs = self.tracker.step(ctx.get("objects", []), ctx.frame.timestamp,

@@ -229,6 +229,10 @@ class Runner:
         frag_files: dict[str, str] = {}
         ctx = Context(f, prev, outputs, self._debug_sink(stage, f.index, frag_debug),
                       self._file_sink(stage, f.index, frag_files))
+        if stage.needs_image and f.load_image is not None:
+            f.image  # noqa: B018 - decode outside the stage's timing (it is I/O)
+            if stage.needs_right and f.load_right is not None:
+                f.right  # noqa: B018
         t0 = time.perf_counter()
         try:
             frag = stage.process(ctx)

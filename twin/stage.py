@@ -96,6 +96,12 @@ class Stage:
     def __init__(self, config: StageConfig | None = None) -> None:
         self.config = config if config is not None else self.Config()
 
+    @property
+    def needs_image(self) -> bool:
+        """Whether :meth:`process` reads the image; the runner then decodes it first, so
+        decoding counts as I/O, not as the stage's time."""
+        return True
+
     def process(self, ctx: Context) -> dict:
         raise NotImplementedError
 

@@ -138,6 +138,7 @@ def main() -> None:
     ap.add_argument("--thresholds", nargs="+", type=float, default=[0.3, 0.35, 0.4, 0.45, 0.5])
     ap.add_argument("--iou", type=float, default=0.5, help="NMS IoU")
     ap.add_argument("--overlap", type=float, default=0.3, help="minimum tile overlap")
+    ap.add_argument("--aspect", type=float, default=1.0, help="tile width over height on wide frames")
     ap.add_argument("--no-full-frame", action="store_true", help="no squashed whole-frame pass")
     ap.add_argument("--containment", default="0.8",
                     help="cross-tile containment threshold, or 'none'")
@@ -148,7 +149,7 @@ def main() -> None:
     args = ap.parse_args()
 
     containment = None if args.containment.lower() == "none" else float(args.containment)
-    det = NanoDet(threads=args.threads, tile_overlap=args.overlap,
+    det = NanoDet(threads=args.threads, tile_overlap=args.overlap, tile_aspect=args.aspect,
                   full_frame=not args.no_full_frame, containment=containment,
                   class_groups=() if args.per_class_nms else (VEHICLE_IDS.tolist(),))
     frames = [f for root in args.data for f in load_frames(root)]

@@ -334,6 +334,7 @@ class NanoDet:
             ``.json``) must sit beside it and hold ``onnx_sha256``.
         threads: onnxruntime intra-op threads.
         tile_overlap: minimum tile overlap, fraction of the tile side.
+        tile_aspect: tile width over height (> 1: fewer, wider tiles on wide frames).
         full_frame: also run one squashed pass over the whole frame when it
             is not square.
         max_tile_side: optional cap on the tile side (see :func:`tiles_for`).
@@ -356,6 +357,7 @@ class NanoDet:
         model_path: str | Path = DEFAULT_MODEL,
         threads: int = 2,
         tile_overlap: float = 0.3,
+        tile_aspect: float = 1.0,
         full_frame: bool = True,
         max_tile_side: int | None = None,
         containment: float | None = 0.8,
@@ -391,6 +393,7 @@ class NanoDet:
         self.size: int = int(inp.shape[2])
         self.output_names: list[str] = [o.name for o in self.session.get_outputs()]
         self.tile_overlap = tile_overlap
+        self.tile_aspect = tile_aspect
         self.full_frame = full_frame
         self.max_tile_side = max_tile_side
         self.containment = containment
@@ -406,9 +409,16 @@ class NanoDet:
         return dict(zip(self.output_names, self.session.run(None, {self.input_name: x})))
 
     def regions(self, width: int, height: int) -> list[tuple[int, int, int, int]]:
-        """The ``(x0, y0, w, h)`` regions :meth:`detect` runs the network on."""
-        regions = [(x0, y0, s, s) for x0, y0, s in
-                   tiles_for(width, height, self.size, self.tile_overlap, self.max_tile_side)]
+        """The ``(x0, y0, w, h)`` regions :meth:`detect` runs the network on: the square
+        tiles, widened by ``tile_aspect`` (the network then sees them squeezed sideways by
+        that factor, which it tolerates well and which saves tiles on wide frames)."""
+        if self.tile_aspect > 1.0 and width > height and (self.max_tile_side or height) >= height:
+            tile_w = min(width, round(height * self.tile_aspect))
+            # tiles_for on a frame tile_w high gives the x positions of tile_w-wide tiles
+            regions = [(x0, 0, tile_w, height) for x0, _, _ in tiles_for(width, tile_w, self.size, self.tile_overlap)]
+        else:
+            regions = [(x0, y0, s, s) for x0, y0, s in
+                       tiles_for(width, height, self.size, self.tile_overlap, self.max_tile_side)]
         if self.full_frame and regions != [(0, 0, width, height)]:
             regions.append((0, 0, width, height))
         return regions
