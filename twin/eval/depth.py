@@ -254,12 +254,13 @@ def summarise(records: list[dict], variants: dict[str, str]) -> dict:
 # -- layouts -------------------------------------------------------------------------------
 
 def detect_layout(path: Path) -> tuple[str, Path]:
+    from .stereo import kitti2015_root
+
     path = Path(path)
     if not path.is_dir():
         raise InputError(f"no such folder: {path}")
-    for p in (path, path / "training"):
-        if all((p / s).is_dir() for s in ("image_2", "image_3", "disp_occ_0")):
-            return "kitti2015", p
+    if (root := kitti2015_root(path)) is not None:
+        return "kitti2015", root
     if path.name == "data" and path.parent.name == "image_02":
         path = path.parent.parent
     if (path / "image_02" / "data").is_dir() and (path / "velodyne_points" / "data").is_dir():

@@ -147,14 +147,21 @@ def middlebury_metrics(estimate: np.ndarray, truth: np.ndarray, nonocc: np.ndarr
 
 # -- layouts -------------------------------------------------------------------------------
 
+def kitti2015_root(path: Path) -> Path | None:
+    """The KITTI 2015 folder (``image_2/``, ``image_3/``, ``disp_occ_0/``) at or under ``path``."""
+    for p in (path, path / "training"):
+        if all((p / s).is_dir() for s in ("image_2", "image_3", "disp_occ_0")):
+            return p
+    return None
+
+
 def detect_layout(path: Path) -> tuple[str, Path]:
     """``("kitti2015", folder)`` or ``("middlebury", folder)``."""
     path = Path(path)
     if not path.is_dir():
         raise InputError(f"no such folder: {path}")
-    for p in (path, path / "training"):
-        if all((p / s).is_dir() for s in ("image_2", "image_3", "disp_occ_0")):
-            return "kitti2015", p
+    if (root := kitti2015_root(path)) is not None:
+        return "kitti2015", root
     if (path / "im0.png").is_file() and (path / "disp0GT.pfm").is_file():
         return "middlebury", path
     if any((q / "im0.png").is_file() and (q / "disp0GT.pfm").is_file() for q in path.iterdir() if q.is_dir()):
