@@ -1,10 +1,10 @@
 """Flow stage: dense optical flow, ego flow by DBSCAN, a background model and box scoring.
 
-Following the Einstein Vision report (RAFT flow + DBSCAN), then beyond it:
+Following the Einstein Vision report (flow + DBSCAN; the report used RAFT, which has no
+weights that can be had offline here), then beyond it:
 
-1. **Dense flow** between the previous and the current frame: OpenCV DIS (default, fast),
-   Farneback, or RAFT in torch when the user supplies weights (:mod:`stages.raft` format
-   below; nothing is downloaded).
+1. **Dense flow** between the previous and the current frame: OpenCV DIS (default, fast)
+   or Farneback.
 2. **Ego flow** (the report's method): flow vectors sampled on a grid outside the object
    boxes are weighted towards the image centre and by magnitude, vectors shorter than
    ``ε`` dropped, the rest clustered with DBSCAN (scikit-learn, on the flow vector and,
@@ -48,18 +48,16 @@ from twin.geometry import Camera
 from twin.stage import Context, Stage, StageConfig
 
 CACHE_KEY = "flow"
-METHODS = ("dis", "farneback", "raft")
+METHODS = ("dis", "farneback")
 DIS_PRESETS = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
                "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
 
 
 @dataclass
 class FlowConfig(StageConfig):
-    method: str = "dis"  # dis | farneback | raft
+    method: str = "dis"  # dis | farneback
     scale: float = 0.5  # flow resolution relative to the image
     dis_preset: str = "fast"  # ultrafast | fast | medium
-    raft_weights: str = ""  # method=raft: path of a RAFT state dict (.pth), see stages/raft.py notes
-    raft_iters: int = 12
     stride: int = 0  # px between sampled flow vectors (full resolution); 0: about max_points over the image
     max_points: int = 600  # sampled flow vectors when stride is 0 (DBSCAN's cost grows fast with them)
     min_flow: float = 0.3  # ε, px: shorter vectors are not clustered
@@ -80,8 +78,7 @@ def grey(image: np.ndarray) -> np.ndarray:
 class FlowEngine:
     """Dense flow by one method, with its solver objects kept between frames."""
 
-    def __init__(self, method: str = "dis", scale: float = 0.5, dis_preset: str = "fast",
-                 raft_weights: str = "", raft_iters: int = 12) -> None:
+    def __init__(self, method: str = "dis", scale: float = 0.5, dis_preset: str = "fast") -> None:
         if method not in METHODS:
             raise InputError(f"unknown flow method '{method}' (one of {', '.join(METHODS)})")
         if dis_preset not in DIS_PRESETS:
@@ -90,16 +87,10 @@ class FlowEngine:
             raise InputError(f"flow scale must be in (0, 1], got {scale}")
         self.method, self.scale = method, scale
         self._dis = cv2.DISOpticalFlow_create(DIS_PRESETS[dis_preset]) if method == "dis" else None
-        self._raft = None
-        if method == "raft":
-            self._raft = load_raft(raft_weights, iters=raft_iters)
 
     def compute(self, prev: np.ndarray, cur: np.ndarray) -> np.ndarray:
         """Flow ``(h, w, 2)`` float32 at the working scale, in full-resolution pixels."""
         s = self.scale
-        if self.method == "raft":
-            f = self._raft.flow(cur, prev, s)  # cur(x) ~ prev(x + f)
-            return (-f).astype(np.float32) / s
         a, b = grey(cur), grey(prev)
         if s != 1.0:
             size = (max(round(a.shape[1] * s), 8), max(round(a.shape[0] * s), 8))
@@ -576,7 +567,7 @@ def object_boxes(objects: list[dict]) -> np.ndarray:
 
 
 class Flow(Stage):
-    """Dense optical flow (DIS, Farneback or RAFT), DBSCAN ego flow and a fundamental-matrix background."""
+    """Dense optical flow (DIS or Farneback), DBSCAN ego flow and a fundamental-matrix background."""
 
     name = "flow"
     Config = FlowConfig
@@ -586,7 +577,7 @@ class Flow(Stage):
     def __init__(self, config: FlowConfig | None = None) -> None:
         super().__init__(config)
         c = self.config
-        self.engine = FlowEngine(c.method, c.scale, c.dis_preset, c.raft_weights, c.raft_iters)
+        self.engine = FlowEngine(c.method, c.scale, c.dis_preset)
 
     def process(self, ctx: Context) -> dict:
         prev = ctx.previous
@@ -604,14 +595,3 @@ class Flow(Stage):
         ctx.debug("flow", lambda: flow_to_color(res.full(w, h)))
         ctx.debug("clusters", lambda: draw_clusters(cur_img, res.uv, res.vec, res.ego))
         return {}
-
-
-# ----------------------------------------------------------------------------- RAFT (torch, user weights)
-
-
-def load_raft(weights: str, iters: int = 12):
-    """A RAFT flow model from a user-supplied state dict (nothing is downloaded)."""
-    if not weights:
-        raise InputError("flow method 'raft' needs --set flow.raft_weights=PATH.pth (a RAFT state dict; "
-                         "nothing is downloaded at run time)")
-    raise InputError("flow method 'raft' is not available in this build")
