@@ -105,14 +105,31 @@ def surface_depth(depth: np.ndarray, box, n: int = DEFAULT_SAMPLES, keep_fractio
     large enough group's middle ``keep_fraction`` averaged. Unlike :func:`robust_box_depth`
     it is not pulled away by background that a loose box takes in (a car's box reaching up
     to the bus behind it). NaN when the box has no valid pixel."""
-    z = np.sort(sample_box(depth, box, n, rng)[2])
-    if z.size == 0:
-        return float("nan")
-    cuts = np.flatnonzero(np.diff(z) > gap * z[:-1]) + 1
-    for group in np.split(z, cuts):
-        if group.size >= min_share * z.size:
-            return middle_mean(group, keep_fraction)
-    return middle_mean(z, keep_fraction)
+    group = nearest_surface(np.sort(sample_box(depth, box, n, rng)[2]), min_share, gap)
+    return middle_mean(group, keep_fraction) if group.size else float("nan")
+
+
+def nearest_surface(z_sorted: np.ndarray, min_share: float = 0.2, gap: float = 0.08) -> np.ndarray:
+    """The first group of sorted depths (split where they jump by more than ``gap``,
+    relative) that holds at least ``min_share`` of them; all of them if none does."""
+    if z_sorted.size == 0:
+        return z_sorted
+    cuts = np.flatnonzero(np.diff(z_sorted) > gap * z_sorted[:-1]) + 1
+    for group in np.split(z_sorted, cuts):
+        if group.size >= min_share * z_sorted.size:
+            return group
+    return z_sorted
+
+
+def near_face_depth(depth: np.ndarray, box, n: int = DEFAULT_SAMPLES, quantile: float = 0.15,
+                    min_share: float = 0.2, gap: float = 0.08,
+                    rng: np.random.Generator | int | None = 0) -> float:
+    """Depth of the nearest part of the nearest surface in a box: a low ``quantile`` of
+    :func:`nearest_surface`. Where a vehicle is seen obliquely its visible side spans its
+    length, so the surface's middle depends on the viewing angle; its near end does not
+    (it is the near corner, what lifting places the box by). NaN without valid pixels."""
+    group = nearest_surface(np.sort(sample_box(depth, box, n, rng)[2]), min_share, gap)
+    return float(np.quantile(group, quantile)) if group.size else float("nan")
 
 
 def center_depth(depth: np.ndarray, box) -> float:

@@ -197,15 +197,13 @@ def _key(box: dict) -> tuple:
 
 
 def pre_track_objects(ctx: Context) -> list[dict]:
-    """The objects tracking received this frame (raw lifted positions), from the last
-    fragment before the track stage's that holds objects."""
-    objs: list[dict] = []
-    for name, frag in ctx.outputs.items():
-        if name == "track":
-            break
-        if "objects" in frag:
-            objs = frag["objects"]
-    return objs
+    """The raw (unfiltered) lifted positions of this frame: the lift stage's objects.
+
+    The classifier's noise model is that of ground-plane lifting; stereo-refined positions
+    (the stereo stage's fragment) made parked cars look moving on synthetic sequences
+    (state accuracy 0.62 against 0.73), so they are not used here until the model covers
+    them."""
+    return ctx.outputs.get("lift", {}).get("objects", [])
 
 
 class MotionClassifier:

@@ -65,7 +65,7 @@ class StereoConfig(StageConfig):
     cloud_max_points: int = 20000
     box_samples: int = 256  # pixels sampled inside each object box for its robust depth
     box_keep: float = 0.5  # middle share of the sorted samples averaged
-    disparity_sigma: float = 0.5  # px, matching noise behind the depth uncertainty
+    disparity_sigma: float = 0.5  # px at matching resolution, the noise behind the depth uncertainty
     min_yaw_points: int = 40  # stereo points on an object needed to fit its yaw from shape
 
 
@@ -310,7 +310,7 @@ def refine_objects(objects: list[dict], depth: np.ndarray, calib: Calibration, c
     """Objects with their range fused from stereo (robust box depth) and the ground-plane
     cues, and a yaw from the shape of their stereo points seen from above where enough
     points exist. Convention: ego frame, metres, radians."""
-    from .depth import fit_rectangle, pixel_point, sample_box, stereo_depth_sigma, surface_depth
+    from .depth import fit_rectangle, near_face_depth, pixel_point, sample_box, stereo_depth_sigma
     from .lift import SIZE_PRIORS, height_sigmas, lift_ground
 
     cam = calib.camera
@@ -319,9 +319,9 @@ def refine_objects(objects: list[dict], depth: np.ndarray, calib: Calibration, c
     if not lifted:
         return objects
     boxes = object_boxes(lifted)
-    z = np.array([surface_depth(depth, b, cfg.box_samples, cfg.box_keep) for b in boxes])
-    # disparity noise (Z²·σd/fB) plus a floor for the object's own depth extent
-    sigma = np.hypot(stereo_depth_sigma(z, k.fx, calib.baseline, cfg.disparity_sigma), 0.03 * z)
+    z = np.array([near_face_depth(depth, b, cfg.box_samples) for b in boxes])
+    # disparity noise (matching at `scale` coarsens it) plus a floor for the object's own extent
+    sigma = np.hypot(stereo_depth_sigma(z, k.fx, calib.baseline, cfg.disparity_sigma / cfg.scale), 0.03 * z)
     sizes = np.array([SIZE_PRIORS.get(o["cls"], SIZE_PRIORS["other"]) for o in lifted])
     res = lift_ground(cam, boxes, sizes, np.array([bool(o.get("truncated")) for o in lifted]),
                       height_sigma=height_sigmas([o["cls"] for o in lifted]), extra_z=z, extra_sigma=sigma)
