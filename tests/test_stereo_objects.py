@@ -5,13 +5,13 @@ import json
 import numpy as np
 import pytest
 
-from twin.io import read_ply
 from twin.runner import Runner
 from twin.sources import open_source
 from twin.stages import Lift, Stereo, Track
 from twin.stages.depth import robust_box_depth, surface_depth
 from twin.stages.detect import Detect, DetectConfig
 from twin.synth import synthesize
+from twin.viewer.run_folder import read_ply_points
 
 
 @pytest.fixture(scope="module")
@@ -35,7 +35,7 @@ def test_stereo_runs_between_lift_and_track_and_saves_the_cloud(run):
     data, out = run
     frame = json.loads((out / "frames" / "000005.json").read_text())
     assert frame["stages"] == ["detect", "lift", "stereo", "track"]
-    xyz, rgb = read_ply(out / frame["files"]["stereo/points"])
+    xyz, rgb = read_ply_points(out / frame["files"]["stereo/points"])
     assert len(xyz) > 1000 and rgb.dtype == np.uint8
     assert np.nanmedian(xyz[:, 2]) < 3.0  # ego frame: most points are on or near the road
 

@@ -54,15 +54,8 @@ PLY_VERTEX = np.dtype([("xyz", "<f4", 3), ("rgb", "u1", 3)])
 
 
 def ply_bytes(xyz: np.ndarray, rgb: np.ndarray) -> bytes:
-    """A binary PLY of coloured points ``xyz (N, 3)`` float, ``rgb (N, 3)`` uint8."""
+    """A binary PLY of coloured points ``xyz (N, 3)`` float, ``rgb (N, 3)`` uint8 (viewers read it
+    with :func:`twin.viewer.run_folder.read_ply_points`)."""
     v = np.empty(len(xyz), PLY_VERTEX)
     v["xyz"], v["rgb"] = xyz, rgb
     return PLY_HEADER.format(n=len(v)).encode() + v.tobytes()
-
-
-def read_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """Points and colours of a PLY written by :func:`ply_bytes`."""
-    data = Path(path).read_bytes()
-    end = data.index(b"end_header\n") + len(b"end_header\n")
-    v = np.frombuffer(data[end:], PLY_VERTEX)
-    return v["xyz"].astype(np.float32), v["rgb"].copy()
