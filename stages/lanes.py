@@ -210,7 +210,6 @@ class Lanes(Stage):
 
     def detect(self, image: np.ndarray, camera: Camera) -> Detection:
         """Mask and fitted lanes of one frame, with colour, style, double lines and sides."""
-        c = self.config
         region = self.region(camera)
         mask, hls, (rr, cc) = self.lane_mask(image, camera)
         flat = rr * region.gx.shape[1] + cc

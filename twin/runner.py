@@ -274,7 +274,7 @@ class Runner:
             if stage.stateful and not must_run:
                 self._ensure_state(stage, i)
             if stage.needs_previous and prev is None and i > 0:
-                prev = self.source.frame(i - 1) if self._last is None or self._last.index != i - 1 else self._last
+                prev = self._frame(i - 1)
             frag = self._run_stage(stage, f, prev, outputs)
             outputs[stage.name] = frag
             if stage.stateful:

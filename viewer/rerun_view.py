@@ -49,7 +49,7 @@ import numpy as np
 from . import colors
 from .run_folder import (FOLLOW_EYE, LABEL_LIFT, MESH_FOR_SIGN, MeshLibrary, Odometry, RunFolder,
                          fixture_placement, lamp_cubes, lamp_size, lane_strips, light_label, mat_to_quat_xyzw,
-                         mesh_for, object_label, object_placement, object_size, read_ply_points, road_surface,
+                         mesh_for, object_label, object_placement, object_size, road_surface,
                          sign_label, skeleton_segments, velocity_arrow, yaw_quat_xyzw)
 
 APP_ID = "twin"
@@ -458,13 +458,7 @@ class RecordingWriter:
         self._boxes2d("world/ego/camera/image/signs", frame.signs, lambda s: colors.sign_color(s.kind), sign_label)
 
     def _points(self, frame) -> None:
-        for name, path in self.run.file_paths(frame).items():
-            if path.suffix.lower() != ".ply":
-                continue
-            try:
-                xyz, rgb = read_ply_points(path)
-            except (ValueError, KeyError, OSError):
-                continue
+        for name, xyz, rgb in self.run.point_clouds(frame):
             fields = {"positions": xyz}
             if rgb is not None:
                 fields["colors"] = rgb

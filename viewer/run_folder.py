@@ -104,6 +104,18 @@ class RunFolder:
                 out[name] = p
         return out
 
+    def point_clouds(self, frame: Frame):
+        """``(name, xyz (N, 3) float32, rgb (N, 3) uint8 or None)`` of each readable PLY side
+        file of the frame; unreadable ones are skipped."""
+        for name, path in self.file_paths(frame).items():
+            if path.suffix.lower() != ".ply":
+                continue
+            try:
+                xyz, rgb = read_ply_points(path)
+            except (ValueError, KeyError, OSError):
+                continue
+            yield name, xyz, rgb
+
     @cached_property
     def run_json(self) -> dict:
         p = self.root / "run.json"

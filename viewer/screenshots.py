@@ -425,7 +425,7 @@ def browser_unavailable() -> str | None:
     try:
         import selenium  # noqa: F401
     except ImportError:
-        return "selenium is not installed (pip install 'twin[browser]')"
+        return "selenium is not installed (pip install -e '.[test]')"
     return None
 
 

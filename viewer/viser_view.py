@@ -28,7 +28,7 @@ import numpy as np
 from . import colors
 from .run_folder import (FOLLOW_EYE, LABEL_LIFT, LAMP_SLOTS, MESH_FOR_CLASS, MESH_FOR_SIGN, EgoPose, MeshLibrary,
                          RunFolder, ego_poses, fixture_placement, lamp_offsets, lamp_size, lamps_lit, lane_strips,
-                         light_label, mat_to_quat_xyzw, object_info, object_label, object_size, read_ply_points,
+                         light_label, mat_to_quat_xyzw, object_info, object_label, object_size,
                          ribbon, road_surface, sign_label, skeleton_segments, velocity_arrow, yaw_quat_wxyz)
 
 LAYERS = ("road & lanes", "objects", "labels", "velocity", "lamps", "traffic lights", "signs", "skeletons",
@@ -566,13 +566,7 @@ class ViserTwin:
         """Point clouds of ``Frame.files`` (PLY), while their layer is on."""
         if not self.layer("point clouds"):
             return
-        for name, path in self.run.file_paths(frame).items():
-            if path.suffix.lower() != ".ply":
-                continue
-            try:
-                xyz, rgb = read_ply_points(path)
-            except (ValueError, KeyError, OSError):
-                continue
+        for name, xyz, rgb in self.run.point_clouds(frame):
             rgb = rgb if rgb is not None else np.full((len(xyz), 3), 200, np.uint8)
             key = f"points:{name}"
             node = self._batched.get(key)

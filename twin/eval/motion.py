@@ -193,9 +193,7 @@ def run_kitti(args: argparse.Namespace) -> dict:
     from twin.eval import tracking
 
     root = Path(args.data_dir)
-    if not (root / "label_02").is_dir():
-        raise InputError(f"{root}: no label_02/ folder (expected the KITTI tracking layout)")
-    seqs = args.sequences.split(",") if args.sequences else sorted(p.stem for p in (root / "label_02").glob("*.txt"))
+    seqs = tracking.sequences(root, args.sequences)
     dt = float(args.frame_interval)
     if not dt > 0:
         raise InputError("--frame-interval must be positive")

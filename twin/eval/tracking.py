@@ -69,6 +69,15 @@ def gt_velocity(track: dict[int, np.ndarray], frame: int, half: int = 2) -> np.n
     return None
 
 
+def sequences(root: Path, chosen: str | None) -> list[str]:
+    """Sequence ids of a KITTI tracking folder: ``chosen`` (comma-separated) or all labelled."""
+    from twin.errors import InputError
+
+    if not (root / "label_02").is_dir():
+        raise InputError(f"{root}: no label_02/ folder (expected the KITTI tracking layout)")
+    return chosen.split(",") if chosen else sorted(p.stem for p in (root / "label_02").glob("*.txt"))
+
+
 def run(args: argparse.Namespace) -> dict:
     from twin.errors import InputError
     from twin.kitti import read_tracking_labels
@@ -78,9 +87,7 @@ def run(args: argparse.Namespace) -> dict:
     from twin.stages.detect import DetectConfig
 
     root = Path(args.data_dir)
-    if not (root / "label_02").is_dir():
-        raise InputError(f"{root}: no label_02/ folder (expected the KITTI tracking layout)")
-    seqs = args.sequences.split(",") if args.sequences else sorted(p.stem for p in (root / "label_02").glob("*.txt"))
+    seqs = sequences(root, args.sequences)
     switches = 0
     speed_err, vec_err, state_ok, state_n, matched = [], [], 0, 0, 0
     timings: dict[str, list[float]] = {}
