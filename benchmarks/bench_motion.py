@@ -7,10 +7,12 @@ DATA_DIR is a KITTI odometry sequence (``image_2/``, ``image_3/``, ``calib.txt``
 ``twin run`` opens. Frames are decoded before timing. Per consecutive pair it times:
 
 - **flow**: dense flow (the flow stage's engine) plus the DBSCAN ego flow and the
-  fundamental-matrix background (:func:`stages.flow.analyse`);
+  fundamental-matrix background (:func:`stages.flow.analyse`), and the grey images the
+  stage keeps for box tracks;
 - **ego**: metric ego motion (stereo odometry on the flow when the source is stereo,
   else the monocular road flow);
-- **classify**: box scoring (:func:`stages.flow.box_motion`) and the per-track test for
+- **classify**: corner tracks in the boxes (:func:`stages.flow.box_tracks`), box scoring
+  (:func:`stages.flow.box_motion`) and the per-track test for
   ``--boxes`` synthetic road objects spread over the road ahead (the odometry layout has
   no labels; the work per box does not depend on what is in it).
 
@@ -32,7 +34,7 @@ import numpy as np
 def main() -> None:
     from twin.sources import open_source
     from twin.stages.ego import DenseGuess, EgoConfig, flow_odometry, stereo_odometry
-    from twin.stages.flow import EgoMotion, FlowConfig, FlowEngine, analyse, box_motion
+    from twin.stages.flow import EgoMotion, FlowConfig, FlowEngine, analyse, box_motion, grey
     from twin.stages.lift import SIZE_PRIORS, lift_ground
     from twin.stages.motion import MotionClassifier, MotionConfig, flow_velocity
     from twin.stages.track import measurement_cov
@@ -77,6 +79,7 @@ def main() -> None:
             dt = frames[i].timestamp - frames[i - 1].timestamp or 0.1
             t0 = time.perf_counter()
             fr = analyse(engine.compute(p, c), engine.scale, k.width, k.height, boxes, cfg)
+            fr.grey, fr.prev_grey = grey(c), grey(p)  # as the flow stage keeps them for the box tracks
             t1 = time.perf_counter()
             if cr is not None and cal.baseline:
                 est = stereo_odometry(c, cr, p, cal, dt, EgoConfig(), boxes, fr, guess)
@@ -86,9 +89,11 @@ def main() -> None:
             speed, yaw_rate = (est.speed, est.yaw_rate) if est is not None else (0.0, 0.0)
             clf.advance(frames[i].timestamp, {"speed": speed, "yaw_rate": yaw_rate})
             motion = EgoMotion.from_ego(cam, dt, speed, yaw_rate)
+            tracks = fr.box_tracks(boxes)
             for j, b in enumerate(boxes):
                 ctr, size = lifted["center"][j], lifted["size"][j]
-                bm = box_motion(fr.flow, fr.scale, b, cam, fr.ego.mean, fr.F, motion, None, (ctr, size, 0.0))
+                bm = box_motion(fr.flow, fr.scale, b, cam, fr.ego.mean, fr.F, motion, None, (ctr, size, 0.0),
+                                MotionConfig.flow_rel_sigma, tracks=tracks[j])
                 xy = ctr[:2]
                 clf.update(j, "car", frames[i].timestamp, xy, measurement_cov(xy, cam.t[:2], 0.05),
                            flow_velocity(bm, cam, dt) if bm is not None else None)

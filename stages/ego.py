@@ -46,7 +46,7 @@ class EgoConfig(StageConfig):
     method: str = "auto"  # auto (stereo when the source has a right image, else flow) | stereo | flow
     force: bool = False  # estimate even when the source gives the ego motion
     max_features: int = 600  # flow method without the flow stage: road corners tracked
-    cell: int = 24  # px: one feature per cell of the image (stereo method)
+    cell: int = 24  # px at 1242 px image width (KITTI), in proportion at others: one feature per cell (stereo)
     quality: float = 0.02  # corner strength relative to the image's strongest (99th percentile)
     max_depth: float = 60.0  # m: farther stereo points are left out
     reprojection: float = 1.0  # px, PnP RANSAC threshold
@@ -132,6 +132,12 @@ def grid_corners(img: np.ndarray, cell: int = 24, rel_threshold: float = 0.02, b
     return np.column_stack((u * 2.0 + 0.5, v * 2.0 + 0.5))
 
 
+def feature_cell(cell: int, width: int, reference: int = 1242) -> int:
+    """The feature cell for an image ``width`` px wide: ``cell`` at the ``reference`` width,
+    in proportion elsewhere (the same number of features over the image), at least 8 px."""
+    return max(int(round(cell * width / reference)), 8)
+
+
 def _refine(a: np.ndarray, b: np.ndarray, pts: np.ndarray, guess: np.ndarray, win: int = 15,
             levels: int = 2) -> tuple[np.ndarray, np.ndarray]:
     """Lucas-Kanade from ``a`` into ``b`` started at ``guess`` (a dense flow's estimate):
@@ -175,7 +181,7 @@ def stereo_odometry(left: np.ndarray, right: np.ndarray, prev_left: np.ndarray, 
     k = calib.camera.intrinsics
     guess = guess or DenseGuess()
     gl, gr, gp = grey(left), grey(right), grey(prev_left)
-    pts = grid_corners(gl, cfg.cell, cfg.quality, boxes)
+    pts = grid_corners(gl, feature_cell(cfg.cell, gl.shape[1]), cfg.quality, boxes)
     if len(pts) < cfg.min_inliers:
         return None
     g = guess.at(gl, gr, pts)

@@ -18,11 +18,12 @@ weights that can be had offline here), then beyond it:
    world prediction at a known depth gives the **residual flow** of a box.
 4. **Box scoring** (:func:`box_motion`): inside a box, with road pixels ignored: the
    report's relative flow ``V_B − E`` and direction ``θ = atan2(−v_r, u_r)``; the median
-   Sampson distance; and, with depth and ego motion, a similarity fit of the
-   rotation-compensated flow (scale ``a`` = time to contact, shift ``b``) turned into the
-   object's metric displacement in the world, with its covariance. That catches what the
-   Sampson distance cannot: vehicles moving along the epipolar lines, e.g. a slow car
-   ahead driving with the ego.
+   Sampson distance; and, with depth and ego motion, a fit of the object's metric
+   displacement in the world between the frames (:func:`fit_displacement`), with its
+   covariance. That catches what the Sampson distance cannot: vehicles moving along the
+   epipolar lines, e.g. a slow car ahead driving with the ego. The flow there comes from
+   Lucas-Kanade tracks of the box's corners (:func:`box_tracks`) where there are enough:
+   dense flow on a weakly textured body is pulled towards its surroundings.
 
 Convention: ``flow[v, u] = (du, dv)`` in full-resolution pixels is the motion from the
 previous to the current frame of the point seen at pixel ``(u, v)`` of the **current**
@@ -334,6 +335,56 @@ def box_samples(box, width: int, height: int, step: float = 4.0, max_side: int =
     return np.column_stack((uu.ravel(), vv.ravel()))
 
 
+def box_tracks(cur: np.ndarray, prev: np.ndarray, boxes, flow: np.ndarray, scale: float, max_corners: int = 25,
+               quality: float = 0.02, min_distance: int = 3, win: int = 11, shrink: float = 0.1,
+               fb_max: float | None = 0.3, levels: int = 1, iters: int = 10) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Flow at the corners inside each of ``boxes (N, 4)`` (shrunk by ``shrink`` on each
+    side): Shi-Tomasi corners of the current grey image, tracked into the previous one by
+    Lucas-Kanade started at the dense ``flow`` (so one pyramid level above the image does), kept where the
+    track back returns within ``fb_max`` px (None: no check). Returns per box pixels ``uv (n, 2)`` and flow
+    ``vec (n, 2)`` (module convention). Each box is tracked in crops of the two images
+    around it (an image pyramid of the whole frame per box would cost more than the rest).
+
+    Dense flow on a weakly textured body (flat paint, the low-poly synthetic cars) takes
+    much of its value from the surroundings; at the object's own corners (windows, lamps,
+    wheels, its outline) the flow is its own."""
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
+    H, W = cur.shape[:2]
+    lk = dict(winSize=(win, win), maxLevel=levels, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+              criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, iters, 0.01))
+    empty = (np.zeros((0, 2)), np.zeros((0, 2)))
+    out = []
+    for x1, y1, x2, y2 in boxes:
+        w, h = x2 - x1, y2 - y1
+        a, b = int(max(x1 + shrink * w, 0)), int(max(y1 + shrink * h, 0))
+        c, d = int(min(x2 - shrink * w, W - 1)) + 1, int(min(y2 - shrink * h, H - 1)) + 1
+        p = cv2.goodFeaturesToTrack(cur[b:d, a:c], max_corners, quality, min_distance,
+                                    blockSize=3) if c - a >= 6 and d - b >= 6 else None
+        if p is None:
+            out.append(empty)
+            continue
+        p = p.reshape(-1, 2) + np.float32([a, b])
+        guess = p - sample_flow(flow, p, scale)
+        # a crop that holds the corners, their guesses and the search window around them
+        m = (1 << levels) * win
+        lo = np.floor(np.minimum(p.min(axis=0), guess.min(axis=0)) - m).clip(0).astype(int)
+        hi = np.ceil(np.maximum(p.max(axis=0), guess.max(axis=0)) + m).astype(int) + 1
+        hi = np.minimum(hi, [W, H])
+        if (hi - lo < 8).any():
+            out.append(empty)
+            continue
+        ca, cb = cur[lo[1]:hi[1], lo[0]:hi[0]], prev[lo[1]:hi[1], lo[0]:hi[0]]
+        p0 = (p - lo).reshape(-1, 1, 2).astype(np.float32)
+        q, st, _ = cv2.calcOpticalFlowPyrLK(ca, cb, p0, (guess - lo).reshape(-1, 1, 2).astype(np.float32), **lk)
+        ok = st.ravel() == 1
+        if fb_max is not None:
+            back, st2, _ = cv2.calcOpticalFlowPyrLK(cb, ca, q, p0.copy(), **lk)
+            ok &= (st2.ravel() == 1) & (np.linalg.norm((back - p0).reshape(-1, 2), axis=1) < fb_max)
+        uv = p[ok].astype(np.float64)
+        out.append((uv, uv - (q.reshape(-1, 2)[ok] + lo)))
+    return out
+
+
 def cuboid_depth(camera: Camera, uv: np.ndarray, center, size, yaw: float = 0.0) -> np.ndarray:
     """Camera depth where the rays of pixels ``uv`` first meet a road-aligned 3D box
     (ego-frame ``center``, ``size`` = length, width, height, heading ``yaw``); NaN where
@@ -355,78 +406,120 @@ def cuboid_depth(camera: Camera, uv: np.ndarray, center, size, yaw: float = 0.0)
 
 
 def fit_displacement(uv: np.ndarray, vec: np.ndarray, camera: Camera, motion: EgoMotion, depth,
-                     iters: int = 5, correlation: float = 4.0, sigma_min: float = 0.35
+                     iters: int = 5, correlation: float = 4.0, sigma_min: float = 0.35, bias_px: float = 0.0
                      ) -> tuple[np.ndarray, np.ndarray, float] | None:
     """World displacement ``D = (dx, dy)`` (current ego axes, m) of a rigid object seen at
     pixels ``uv`` with flow ``vec`` at camera depths ``depth`` (one or per pixel): Gauss-Newton on
     ``x_prev = π(R·(X − D) + t)`` with Huber, then Tukey weights (what does not move with
     the object, background showing inside the box, is rejected). Returns ``D``, its
-    covariance (fit noise times ``correlation``: neighbouring flow samples are not
-    independent) and the residual scale (px, at least ``sigma_min``: the flow's own noise)."""
+    covariance and the residual scale (px, at least ``sigma_min``: the flow's own noise).
+
+    The covariance is the fit noise times ``correlation`` (neighbouring flow samples are
+    not independent) plus the effect of a flow error common to the whole box, ``bias_px``
+    px in u and v (dense flow pulls a weakly textured body towards its surroundings; no
+    number of samples averages that away): ``σ_b²·G·Gᵀ`` with ``G`` the fit's response to
+    a uniform shift of all the flow vectors."""
     uv = np.asarray(uv, np.float64).reshape(-1, 2)
     n = len(uv)
     if n < 4:
         return None
     k = camera.intrinsics
-    x0 = uv - np.asarray(vec, np.float64).reshape(-1, 2)
+    x0 = (uv - np.asarray(vec, np.float64).reshape(-1, 2)).reshape(-1)
     z1 = np.broadcast_to(np.asarray(depth, np.float64), (n,))
     X1 = np.column_stack(((uv[:, 0] - k.cx) / k.fx, (uv[:, 1] - k.cy) / k.fy, np.ones(n))) * z1[:, None]
-    B = motion.R @ camera.R.T[:, :2]  # d X_prev / d D (ego x, y) is -B
+    B = motion.R @ camera.R.T[:, :2]  # X_prev = X1·Rᵀ + t − B·D: d X_prev / d D (ego x, y) is −B
+    X1p = X1 @ motion.R.T + motion.t
+    f = np.array([k.fx, k.fy])
+    c0 = np.array([k.cx, k.cy])
     D = np.zeros(2)
     w = np.ones(2 * n)
     sigma = 1.0
     J = np.zeros((2 * n, 2))
     for it in range(iters):
-        Xp = (X1 - camera.R.T[:, :2] @ D) @ motion.R.T + motion.t
-        z = np.maximum(Xp[:, 2], 1e-6)
-        proj = np.column_stack((k.fx * Xp[:, 0] / z + k.cx, k.fy * Xp[:, 1] / z + k.cy))
-        r = (x0 - proj).reshape(-1)
-        # d proj / d Xp, then chain with d Xp / d D = -B
-        dP = np.zeros((n, 2, 3))
-        dP[:, 0, 0] = k.fx / z
-        dP[:, 0, 2] = -k.fx * Xp[:, 0] / z**2
-        dP[:, 1, 1] = k.fy / z
-        dP[:, 1, 2] = -k.fy * Xp[:, 1] / z**2
-        J = -(dP @ B).reshape(-1, 2)
+        Xp = X1p - B @ D
+        iz = 1.0 / np.maximum(Xp[:, 2], 1e-6)
+        proj = Xp[:, :2] * iz[:, None] * f + c0
+        r = x0 - proj.reshape(-1)
+        # d proj / d Xp chained with d Xp / d D = −B: rows u, v per sample
+        J = np.empty((n, 2, 2))
+        J[:, 0] = np.outer(-f[0] * iz, B[0]) + np.outer(f[0] * Xp[:, 0] * iz * iz, B[2])
+        J[:, 1] = np.outer(-f[1] * iz, B[1]) + np.outer(f[1] * Xp[:, 1] * iz * iz, B[2])
+        J = J.reshape(-1, 2)
         if it == 0:
-            c = (r.reshape(-1, 2) - np.median(r.reshape(-1, 2), axis=0)).reshape(-1)
-            sigma = max(1.4826 * float(np.median(np.abs(c))), sigma_min)
-            w = np.ones(2 * n)
+            r2 = r.reshape(-1, 2)
+            sigma = max(1.4826 * float(np.median(np.abs(r2 - np.median(r2, axis=0)))), sigma_min)
         else:
             sigma = max(1.4826 * float(np.median(np.abs(r))), sigma_min)
-            u = r / (4.685 * sigma)
-            w = np.where(np.abs(u) < 1, (1 - u * u) ** 2, 0.0)
+            u = np.minimum(np.abs(r) / (4.685 * sigma), 1.0)
+            w = (1 - u * u) ** 2
         Jw = J * w[:, None]
-        N = Jw.T @ J
-        if np.linalg.cond(N) > 1e10:
+        (a, b), (_, d) = Jw.T @ J
+        g0, g1 = Jw.T @ r
+        det = a * d - b * b
+        half, disc = (a + d) / 2, math.sqrt(max(((a - d) / 2) ** 2 + b * b, 0.0))
+        if not half - disc > (half + disc) * 1e-10:  # ill-conditioned (cond > 1e10) or empty
             return None
-        D = D + np.linalg.solve(N, Jw.T @ r)
+        step = np.array([d * g0 - b * g1, a * g1 - b * g0]) / det
+        D = D + step
+        if it >= 2 and float(np.abs(step).max()) < 1e-4:  # converged (robust weights in use)
+            break
     used = float(w.sum()) / 2
     if used < 4:
         return None
-    cov = np.linalg.inv((J * w[:, None]).T @ J) * sigma**2 * correlation
+    Jw = J * w[:, None]
+    Ninv = np.linalg.inv(Jw.T @ J)
+    cov = Ninv * sigma**2 * correlation
+    if bias_px > 0:
+        # a shift b of every flow vector moves every x_prev by −b: the residuals by +b
+        G = Ninv @ Jw.reshape(n, 2, 2).sum(axis=0).T
+        cov = cov + G @ G.T * bias_px**2
     return D, cov, sigma
+
+
+@dataclass(frozen=True)
+class FlowNoise:
+    """Noise model of flow samples in a box, for :func:`fit_displacement`."""
+
+    sigma_min: float  # px: floor of the per-sample noise
+    correlation: float  # variance inflation: neighbouring samples are not independent
+    bias_px: float  # px in u and v: error common to the whole box
+
+
+# measured on synthetic sequences (exact flow known), median box errors: dense DIS flow on a
+# weakly textured body is pulled towards its surroundings (about 0.5 px), corner tracks are
+# not (about 0.1 px)
+DENSE_NOISE = FlowNoise(sigma_min=0.35, correlation=4.0, bias_px=0.5)
+TRACK_NOISE = FlowNoise(sigma_min=0.1, correlation=2.0, bias_px=0.1)
 
 
 def box_motion(flow: np.ndarray, scale: float, box, camera: Camera, ego_flow: np.ndarray,
                F: np.ndarray | None = None, motion: EgoMotion | None = None, depth: float | None = None,
-               cuboid: tuple | None = None,
-               depth_rel_sigma: float = 0.08, correlation: float = 4.0, road: bool = True,
-               min_box: float = 20.0) -> BoxMotion | None:
+               cuboid: tuple | None = None, depth_rel_sigma: float = 0.08, road: bool = True,
+               min_box: float = 20.0, tracks: tuple | None = None, min_tracks: int = 8,
+               noise: FlowNoise = DENSE_NOISE, track_noise: FlowNoise = TRACK_NOISE) -> BoxMotion | None:
     """Flow evidence of the object in ``box`` (see the module notes).
 
     ``depth`` is the camera-frame depth of the object's visible surface (m), or better
     ``cuboid = (center, size, yaw)`` its 3D box, which gives each pixel its own depth and
     leaves out pixels that miss the box (background); with either and ``motion`` the flow gives the object's world displacement between the frames (camera
-    axes) and its covariance: flow noise from the fit (times ``correlation``, flow being
-    smooth over neighbouring samples) plus a relative depth error ``depth_rel_sigma``;
+    axes) and its covariance: the flow ``noise`` (:class:`FlowNoise`, :func:`fit_displacement`)
+    and a relative depth error ``depth_rel_sigma``;
     boxes smaller than ``min_box`` px (mostly background at their edges) give no displacement.
+
+    ``tracks = (uv, vec)`` (:func:`box_tracks`), when there are at least ``min_tracks``,
+    replace the dense flow sampled on a grid in the box; their flow is the object's own,
+    and their noise is ``track_noise``.
     """
     k = camera.intrinsics
-    uv = box_samples(box, k.width, k.height)
-    if len(uv) < 4:
-        return None
-    vec = sample_flow(flow, uv, scale).astype(np.float64)
+    tracked = tracks is not None and len(tracks[0]) >= min_tracks
+    if tracked:
+        uv, vec = (np.asarray(a, np.float64).reshape(-1, 2) for a in tracks)
+        noise = track_noise
+    else:
+        uv = box_samples(box, k.width, k.height)
+        if len(uv) < 4:
+            return None
+        vec = sample_flow(flow, uv, scale).astype(np.float64)
     if road and motion is not None:
         keep = ~road_mask(camera, motion, uv, vec)
         if keep.sum() >= 4:
@@ -453,9 +546,10 @@ def box_motion(flow: np.ndarray, scale: float, box, camera: Camera, ego_flow: np
     out.residual = res
     if np.hypot(*res) > 1e-6:
         out.direction = float(math.atan2(-res[1], res[0]))
-    if min(x2 - x1, y2 - y1) < min_box or len(uv) < 12:
+    if min(x2 - x1, y2 - y1) < min_box or len(uv) < (min_tracks if tracked else 12):
         return out
-    fit = fit_displacement(uv, vec, camera, motion, z, correlation=correlation)
+    fit = fit_displacement(uv, vec, camera, motion, z, correlation=noise.correlation, sigma_min=noise.sigma_min,
+                           bias_px=noise.bias_px)
     if fit is None:
         return out
     D, C, _ = fit
@@ -533,6 +627,14 @@ class FlowResult:
     F: np.ndarray | None  # fundamental matrix of the background (x_curᵀ F x_prev = 0)
     F_inliers: np.ndarray  # (N,) bool
     ms: float = 0.0
+    grey: np.ndarray | None = None  # the current and the previous grey image (full resolution), for box tracks
+    prev_grey: np.ndarray | None = None
+
+    def box_tracks(self, boxes, **kw) -> list[tuple[np.ndarray, np.ndarray]] | None:
+        """:func:`box_tracks` in ``boxes``; None without the images."""
+        if self.grey is None or self.prev_grey is None:
+            return None
+        return box_tracks(self.grey, self.prev_grey, boxes, self.flow, self.scale, **kw)
 
     def full(self, width: int, height: int) -> np.ndarray:
         return upsample(self.flow, width, height)
@@ -590,6 +692,7 @@ class Flow(Stage):
         h, w = cur_img.shape[:2]
         f = self.engine.compute(prev_img, cur_img)
         res = analyse(f, self.engine.scale, w, h, object_boxes(ctx.get("objects", [])), self.config)
+        res.grey, res.prev_grey = grey(cur_img), grey(prev_img)
         res.ms = (time.perf_counter() - t0) * 1e3
         ctx.frame._cache[CACHE_KEY] = res
         ctx.debug("flow", lambda: flow_to_color(res.full(w, h)))

@@ -5,26 +5,46 @@ Evidence, per track, over a sliding window of ``window`` seconds:
 - **the track's world positions**: the raw lifted ground positions of the track's
   detections (not the tracker's smoothed state, whose errors are correlated in time),
   carried into a world frame dead-reckoned from the ego motion (the source's, or the ego
-  stage's estimate), each with the lifting covariance of :func:`stages.track.measurement_cov`
-  (long along the viewing ray, growing with range). Boxes cut by the image border are left
-  out: their bottom edge and one side are not the object's, so their positions slide as
-  the object leaves the image.
-- **the residual flow** (when the flow stage ran and the object has a depth): the box's
-  flow against the static-world prediction, as a metric world displacement over the frame
-  pair (:func:`stages.flow.box_motion`), i.e. a direct velocity measurement with its
+  stage's estimate; a frame or two without one keep the last), each with the
+  frame-to-frame noise of :func:`stages.track.measurement_cov` (long along the viewing
+  ray, growing with range). Boxes cut by the image border are left out: their bottom edge
+  and one side are not the object's, so their positions slide as the object leaves the
+  image.
+- **the residual flow** (when the flow stage ran and the object has a depth): the flow
+  at the corners in the box (:func:`stages.flow.box_tracks`; dense flow where there are
+  too few) against the static-world prediction, as a metric world displacement over the
+  frame pair (:func:`stages.flow.box_motion`), i.e. a direct velocity measurement with its
   covariance. It is what decides early (a new track has no history yet) and near (where
-  flow is precise). A flow measurement that contradicts a track with enough history (an
-  occluder in the box) is dropped.
+  flow is precise). A flow velocity that contradicts the positions (an occluder in the
+  box) is dropped; it is tested against the positions alone, since flow errors repeat
+  from frame to frame and would confirm themselves.
 
 Both enter one weighted least-squares fit of a constant world velocity (positions at
-their times, flow velocities as they are); its speed ``s`` and significance ``m =
-sqrt(vᵀ C⁻¹ v)`` make a sequential test with hysteresis in time: a track at rest turns
-**moving** when ``s > on`` and ``m > sigmas_on``, a moving one comes to rest when
-``s < off`` or ``m < sigmas_off`` (class thresholds: vehicles, people and bikes move at
-different speeds). At rest, a track that was moving is **stopped** (e.g. in traffic),
-one that never moved **parked**; people and bikes at rest are always "stopped". Because
-the test is on world velocity, a slow car ahead driving with the ego (tiny image motion)
-is moving, and a parked car passing by (large image motion) is parked.
+their times, flow velocities as they are, ``n`` of them counting as ``n / (1 + ρ(n − 1))``
+independent ones: ``flow_correlation``). Then the error that no number of frames
+averages away: **the range scale of lifting**. A class size prior that does not fit the
+object (a van lifted as a car, a short person) puts every position, and every flow depth,
+a relative ``ε`` too far, so an object at rest appears to move at ``−ε·v_cam``, along
+the ego's own motion (:func:`scale_cov`; measured on KITTI tracking labels: 5.5 % rms
+per car track, 6 % per pedestrian, vans 23 % too near). ``scale_sigma`` enters the fit's
+covariance as it would for an object at rest, and a car at rest turns moving only on the
+velocity that a scale error within ``[−scale_near, scale_far]`` does not explain
+(:func:`unexplained_velocity`: the one car prior covers vans and SUVs, which are taller,
+and few lower cars); a moving one comes to rest on its fitted velocity (a car slowing
+down stays moving until it is nearly still).
+
+The speed ``s`` and its significance ``m = s / σ`` (``σ`` along the velocity:
+:func:`speed_significance`) make a sequential test with hysteresis in time: a track at
+rest turns **moving** when ``s > on`` and ``m > sigmas_on``, a moving one comes to rest
+when ``s < off`` or ``m < sigmas_off`` (class thresholds: vehicles, people and bikes move
+at different speeds). At rest, a track that was moving is **stopped** (e.g. in
+traffic), one that never moved **parked**; people and bikes at rest are always
+"stopped". Because the test is on world velocity, a slow car ahead driving with the ego
+(tiny image motion) is moving, and a parked car passing by (large image motion) is
+parked. What lifting from size priors cannot tell apart is an object at rest from one
+moving slowly along the ego's direction: with the ego at 10 m/s, a car ahead setting off
+or first seen at under about 5 m/s, or a pedestrian walking along at 1.3 m/s, reads as
+at rest.
 
 Direction: in the image ``θ = atan2(−v_r, u_r)`` of the residual flow (the report's
 formula, up positive); in 3D the heading of the world velocity, written as the object's
@@ -47,6 +67,7 @@ from twin.geometry import Camera
 from twin.stage import Context, Stage, StageConfig
 
 from .flow import BoxMotion, EgoMotion, box_motion, flow_result
+from .lift import HEIGHT_SIGMA
 from .track import measurement_cov
 
 VEHICLES = {"car", "truck", "bus", "motorcycle"}
@@ -63,11 +84,17 @@ class MotionConfig(StageConfig):
     slow_off: float = 0.45
     sigmas_on: float = 2.0  # significance of the speed to turn moving
     sigmas_off: float = 1.0  # ... below which a moving track comes to rest
-    range_sigma: float = 0.05  # relative range noise of lifted positions (as the tracker's)
+    range_sigma: float = 0.05  # relative range noise of lifted positions, frame to frame (as the tracker's)
+    scale_sigma: float = 0.06  # relative range error common to a track's positions and flow depths (size prior)
+    scale_near: float = 0.35  # a car at rest may read this much too near (a van, taller than the prior) ...
+    scale_far: float = 0.1  # ... or this much too far (lower) before it can turn moving
     use_flow: bool = True  # use the flow stage's residual flow when it ran
     flow_gate: float = 3.0  # Mahalanobis distance beyond which a flow velocity contradicts the track
     flow_rel_sigma: float = 0.3  # relative error of flow displacements (depth, shape, textureless bodies)
+    flow_correlation: float = 0.5  # correlation of a track's flow velocity errors from frame to frame
+    box_tracks: bool = True  # flow from Lucas-Kanade tracks of the box's corners (dense flow where too few)
     max_gap: float = 1.0  # s: history older than this when a track reappears is dropped
+    ego_hold: float = 0.3  # s: frames without ego motion this soon after the last keep its motion
     prior_dof: float = 4.0  # weight (degrees of freedom) of the nominal noise against the fit's residuals
 
 
@@ -98,10 +125,20 @@ class Fit:
 
     @property
     def significance(self) -> float:
-        try:
-            return float(math.sqrt(max(self.v @ np.linalg.solve(self.cov, self.v), 0.0)))
-        except np.linalg.LinAlgError:
-            return 0.0
+        """Significance of the speed: ``|v| / σ`` with ``σ`` the standard deviation of the
+        velocity along its own direction (a tiny but precise sideways drift of a parked car
+        must not make a noisy forward estimate significant)."""
+        return speed_significance(self.v, self.cov)
+
+
+def speed_significance(v: np.ndarray, cov: np.ndarray) -> float:
+    """``|v| / sqrt(v̂ᵀ C v̂)`` (0 for a zero velocity)."""
+    s = float(np.hypot(*v))
+    if not s > 0:
+        return 0.0
+    u = np.asarray(v, np.float64) / s
+    var = float(u @ cov @ u)
+    return s / math.sqrt(var) if var > 0 else math.inf
 
 
 def rot2(a: float) -> np.ndarray:
@@ -109,31 +146,54 @@ def rot2(a: float) -> np.ndarray:
     return np.array([[c, -s], [s, c]])
 
 
-def fit_velocity(t: float, positions: list, flows: list = (), prior_dof: float | None = None) -> Fit | None:
+def scale_cov(ego_velocity: np.ndarray, sigma: float) -> np.ndarray:
+    """Velocity covariance of a static object lifted with a range scale error of relative
+    ``sigma`` (the same in every frame of the track: a class size prior that does not fit
+    the object). The lifted position is ``(1 + ε)·r``, so its world velocity is off by
+    ``ε·(v − v_cam)``: for an object at rest ``−ε·v_cam``, a slide along the ego's motion
+    (and the same for the flow, whose depths come from the same lifting)."""
+    v = np.asarray(ego_velocity, np.float64).reshape(2)
+    return np.outer(v, v) * sigma**2
+
+
+def fit_velocity(t: float, positions: list, flows: list = (), prior_dof: float | None = None,
+                 flow_correlation: float = 0.0, extra_cov: np.ndarray | None = None) -> Fit | None:
     """Weighted least squares of ``p(τ) = p0 + v·(τ − t)`` to world positions and direct
     velocity measurements; None when the velocity is not determined.
 
     With ``prior_dof`` the covariance is scaled by the a-posteriori variance factor
     ``(ν0 + χ²) / (ν0 + dof)``: the nominal noise with the weight of ``ν0`` degrees of
     freedom, the fit's own residuals with theirs (precise boxes give a confident test,
-    jittery ones a cautious one)."""
-    if not positions and not flows:
+    jittery ones a cautious one). ``flow_correlation`` ``ρ`` is the correlation of the
+    flow velocities' errors from frame to frame (flow errors come from the object's look,
+    which barely changes): ``n`` of them count as ``n / (1 + ρ(n − 1))`` independent ones.
+    ``extra_cov`` is added to the velocity covariance last: errors common to all the
+    measurements (:func:`scale_cov`), which no number of frames averages away."""
+    n_p, n_f = len(positions), len(flows)
+    if not n_p and not n_f:
         return None
-    if not positions:  # velocity measurements only
-        W = sum(np.linalg.inv(C) for _, _, C in flows)
-        cov = np.linalg.inv(W)
-        return Fit(cov @ sum(np.linalg.inv(C) @ v for _, v, C in flows), cov, 0, len(flows))
+    deflate = 1.0 / (1.0 + flow_correlation * max(n_f - 1, 0))
+    if n_f:
+        vf = np.array([f[1] for f in flows], np.float64).reshape(-1, 2)
+        Wf = np.linalg.inv(np.array([f[2] for f in flows], np.float64).reshape(-1, 2, 2)) * deflate
     A = np.zeros((4, 4))
     y = np.zeros(4)
-    for ti, p, C in positions:
-        W = np.linalg.inv(C)
-        H = np.hstack((np.eye(2), np.eye(2) * (ti - t)))
-        A += H.T @ W @ H
-        y += H.T @ W @ p
-    for _, v, C in flows:
-        W = np.linalg.inv(C)
-        A[2:, 2:] += W
-        y[2:] += W @ v
+    if n_p:
+        tp = np.array([p[0] for p in positions], np.float64) - t
+        pp = np.array([p[1] for p in positions], np.float64).reshape(-1, 2)
+        Wp = np.linalg.inv(np.array([p[2] for p in positions], np.float64).reshape(-1, 2, 2))
+        # H_i = [I, I·τ_i]: the blocks of Σ HᵀWH and Σ HᵀWp
+        A[:2, :2] = Wp.sum(axis=0)
+        A[:2, 2:] = A[2:, :2] = (Wp * tp[:, None, None]).sum(axis=0)
+        A[2:, 2:] = (Wp * (tp**2)[:, None, None]).sum(axis=0)
+        Wpp = np.einsum("nij,nj->ni", Wp, pp)
+        y[:2] = Wpp.sum(axis=0)
+        y[2:] = (Wpp * tp[:, None]).sum(axis=0)
+    if n_f:
+        A[2:, 2:] += Wf.sum(axis=0)
+        y[2:] += np.einsum("nij,nj->i", Wf, vf)
+    if not n_p:
+        A[:2, :2] = np.eye(2)  # no positions: p0 is free and decoupled
     try:
         cov = np.linalg.inv(A)
     except np.linalg.LinAlgError:
@@ -144,23 +204,43 @@ def fit_velocity(t: float, positions: list, flows: list = (), prior_dof: float |
     C = cov[2:, 2:]
     if prior_dof is not None:
         chi2 = 0.0
-        for ti, p, Cp in positions:
-            r = p - x[:2] - x[2:] * (ti - t)
-            chi2 += float(r @ np.linalg.solve(Cp, r))
-        for _, v, Cf in flows:
-            r = v - x[2:]
-            chi2 += float(r @ np.linalg.solve(Cf, r))
-        dof = max(2 * len(positions) + 2 * len(flows) - 4, 0)
+        if n_p:
+            r = pp - x[:2] - np.outer(tp, x[2:])
+            chi2 += float(np.einsum("ni,nij,nj->", r, Wp, r))
+        if n_f:
+            r = vf - x[2:]
+            chi2 += float(np.einsum("ni,nij,nj->", r, Wf, r))
+        dof = max(2 * n_p + 2 * n_f * deflate - (4 if n_p else 2), 0.0)
         C = C * (prior_dof + chi2) / (prior_dof + dof)
-    return Fit(x[2:], C, len(positions), len(flows))
+    if extra_cov is not None:
+        C = C + extra_cov
+    return Fit(x[2:], C, n_p, n_f)
 
 
-def decide(state: str | None, fit: Fit, on: float, off: float, k_on: float, k_off: float) -> str:
-    """One step of the hysteresis test: "moving" or "rest"."""
-    s, m = fit.speed, fit.significance
+def unexplained_velocity(v: np.ndarray, cov: np.ndarray, ego_velocity: np.ndarray, near: float,
+                         far: float) -> np.ndarray:
+    """The part of a fitted world velocity ``v`` that no range scale error of lifting in
+    ``[−near, far]`` explains: an object at rest lifted a relative ``ε`` too far appears
+    to move at ``−ε·v_cam`` (:func:`scale_cov`), so ``v − λ·v_cam`` with ``λ ∈ [−far,
+    near]`` the one nearest ``v`` in the metric of ``cov``."""
+    v = np.asarray(v, np.float64)
+    e = np.asarray(ego_velocity, np.float64).reshape(2)
+    if not float(e @ e) > 0:
+        return v
+    W = np.linalg.inv(cov)
+    lam = float(np.clip((e @ W @ v) / (e @ W @ e), -far, near))
+    return v - lam * e
+
+
+def decide(state: str | None, fit: Fit, on: float, off: float, k_on: float, k_off: float,
+           onset: np.ndarray | None = None) -> str:
+    """One step of the hysteresis test: "moving" or "rest". A track at rest turns moving
+    on ``onset`` (the velocity a scale error of lifting does not explain; default the
+    fit's), a moving one comes to rest on the fit's velocity."""
     if state == "moving":
-        return "rest" if (s < off or m < k_off) else "moving"
-    return "moving" if (s > on and m > k_on) else "rest"
+        return "rest" if (fit.speed < off or fit.significance < k_off) else "moving"
+    v = fit.v if onset is None else np.asarray(onset, np.float64)
+    return "moving" if (float(np.hypot(*v)) > on and speed_significance(v, fit.cov) > k_on) else "rest"
 
 
 def label(tm: TrackMotion) -> str:
@@ -213,6 +293,8 @@ class MotionClassifier:
         self.cfg = cfg
         self.tracks: dict[int, TrackMotion] = {}
         self.pose = np.zeros(3)  # world x, y, heading of the ego
+        self.velocity = np.zeros(2)  # world velocity of the ego (camera), m/s
+        self.last_ego: tuple[float, float, float] | None = None  # speed, yaw rate, time of the last ego motion
         self.last_time: float | None = None
         self.world_ok = False
 
@@ -223,6 +305,10 @@ class MotionClassifier:
         self.last_time = timestamp
         ego = ego or {}
         v, w = ego.get("speed"), ego.get("yaw_rate")
+        if v is not None and w is not None:
+            self.last_ego = (float(v), float(w), timestamp)
+        elif self.last_ego is not None and timestamp - self.last_ego[2] <= self.cfg.ego_hold:
+            v, w = self.last_ego[:2]  # a frame or two without an estimate: the ego keeps its motion
         if v is None or w is None:
             if dt > 0 or self.world_ok:
                 # the world frame is lost: positions before and after cannot be compared
@@ -234,6 +320,7 @@ class MotionClassifier:
             x, y, psi = self.pose
             mid = psi + w * dt / 2
             self.pose = np.array([x + v * dt * math.cos(mid), y + v * dt * math.sin(mid), psi + w * dt])
+        self.velocity = float(v) * np.array([math.cos(self.pose[2]), math.sin(self.pose[2])])
         self.world_ok = True
         return dt
 
@@ -242,6 +329,13 @@ class MotionClassifier:
         return self.pose[:2] + R @ xy, R @ cov @ R.T
 
     # -- per frame ----------------------------------------------------------------------
+    def scale_sigma(self, cls: str) -> float:
+        """Relative range scale error of lifting for a class: ``scale_sigma`` (cars,
+        people, bikes), more for classes whose real heights spread more around their prior
+        (:data:`stages.lift.HEIGHT_SIGMA`: trucks run from pickups to box trucks)."""
+        h = HEIGHT_SIGMA.get(cls, HEIGHT_SIGMA["other"])
+        return self.cfg.scale_sigma * max(h / HEIGHT_SIGMA["car"], 1.0)
+
     def thresholds(self, cls: str) -> tuple[float, float]:
         c = self.cfg
         return (c.slow_on, c.slow_off) if cls in SLOW else (c.vehicle_on, c.vehicle_off)
@@ -266,10 +360,15 @@ class MotionClassifier:
         tm.flows = [f for f in tm.flows if f[0] > horizon]
         if xy is not None and self.world_ok:
             tm.positions.append((t, *self.to_world(np.asarray(xy, np.float64), np.asarray(cov, np.float64))))
+        systematic = scale_cov(self.velocity, self.scale_sigma(cls))
         if flow_v is not None and self.world_ok:
             R = rot2(float(self.pose[2]))
             v, C = R @ flow_v[0], R @ flow_v[1] @ R.T
-            ref = fit_velocity(t, tm.positions, tm.flows) if len(tm.positions) >= 2 else None
+            # tested against the positions alone: against a fit that holds the earlier flows,
+            # a flow biased the same way in every frame (an object's look barely changes)
+            # would keep confirming itself
+            ref = (fit_velocity(t, tm.positions, (), c.prior_dof, extra_cov=systematic)
+                   if len(tm.positions) >= c.min_measurements else None)
             consistent = True
             if ref is not None:
                 dv = v - ref.v
@@ -279,11 +378,14 @@ class MotionClassifier:
                 tm.flows.append((t, v, C))
         if len(tm.positions) < c.min_measurements and not tm.flows:
             return tm
-        fit = fit_velocity(t, tm.positions, tm.flows, c.prior_dof)
+        fit = fit_velocity(t, tm.positions, tm.flows, c.prior_dof, c.flow_correlation, systematic)
         if fit is None:
             return tm
         on, off = self.thresholds(cls)
-        tm.state = decide(tm.state, fit, on, off, c.sigmas_on, c.sigmas_off)
+        onset = None
+        if cls == "car":  # one prior for cars to vans: a van at rest reads too near
+            onset = unexplained_velocity(fit.v, fit.cov, self.velocity, c.scale_near, c.scale_far)
+        tm.state = decide(tm.state, fit, on, off, c.sigmas_on, c.sigmas_off, onset)
         tm.was_moving |= tm.state == "moving"
         tm.fit = fit
         return tm
@@ -300,12 +402,15 @@ class MotionClassifier:
         return float(math.atan2(v[1], v[0]))
 
     def state(self) -> dict:
-        return {"tracks": self.tracks, "pose": self.pose, "last_time": self.last_time, "world_ok": self.world_ok}
+        return {"tracks": self.tracks, "pose": self.pose, "velocity": self.velocity, "last_ego": self.last_ego,
+                "last_time": self.last_time, "world_ok": self.world_ok}
 
     def load(self, s: dict | None) -> None:
         s = s or {}
         self.tracks = dict(s.get("tracks", {}))
         self.pose = np.asarray(s.get("pose", np.zeros(3)), np.float64)
+        self.velocity = np.asarray(s.get("velocity", np.zeros(2)), np.float64)
+        self.last_ego = s.get("last_ego")
         self.last_time = s.get("last_time")
         self.world_ok = bool(s.get("world_ok", False))
 
@@ -345,18 +450,21 @@ class Motion(Stage):
             motion = EgoMotion.from_ego(cam, dt, ego["speed"], ego["yaw_rate"])
         origin = cam.t[:2]
         self.last = {}
-        for o in objects:
-            tid = o.get("track_id")
-            if tid is None or o.get("box") is None:
-                continue
+        tracked = [o for o in objects if o.get("track_id") is not None and o.get("box") is not None]
+        boxes = [[o["box"][k] for k in ("x1", "y1", "x2", "y2")] for o in tracked]
+        corner_tracks = fr.box_tracks(boxes) if fr is not None and c.box_tracks and boxes else None
+        for i, o in enumerate(tracked):
+            tid = o["track_id"]
             r = raw.get(_key(o["box"]), o)
             xy = cov = None
             if r.get("center") is not None and not r.get("truncated"):
                 xy = np.asarray(r["center"][:2], np.float64)
-                cov = measurement_cov(xy, origin, c.range_sigma, r.get("confidence", 1.0))
+                # frame-to-frame noise only: what makes lifting unsure (the class size prior)
+                # is the same in every frame, and enters the fit once (scale_sigma)
+                cov = measurement_cov(xy, origin, c.range_sigma)
             flow_v, direction = None, None
             if fr is not None:
-                box = [o["box"][k] for k in ("x1", "y1", "x2", "y2")]
+                box = boxes[i]
                 depth = cuboid = None
                 if o.get("center") is not None:
                     if o.get("size"):
@@ -364,7 +472,7 @@ class Motion(Stage):
                     else:
                         depth = visible_face_depth(cam, o["center"], None, None)
                 bm = box_motion(fr.flow, fr.scale, box, cam, fr.ego.mean, fr.F, motion, depth, cuboid,
-                                c.flow_rel_sigma)
+                                c.flow_rel_sigma, tracks=corner_tracks[i] if corner_tracks else None)
                 if bm is not None:
                     self.last[tid] = bm
                     direction = bm.direction

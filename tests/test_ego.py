@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from twin.geometry import Camera
-from twin.stages.ego import camera_to_ego, fit_rigid_2d, ground_odometry, grid_corners, stereo_odometry
+from twin.stages.ego import (camera_to_ego, feature_cell, fit_rigid_2d, ground_odometry, grid_corners,
+                             stereo_odometry)
 from twin.stages.flow import EgoMotion, static_flow
 
 from .conftest import data_path
@@ -17,6 +18,13 @@ def test_camera_motion_round_trip(asym_intrinsics):
     speed, yaw_rate = camera_to_ego(cam, m, 0.1)
     assert speed == pytest.approx(13.0, rel=1e-6)
     assert yaw_rate == pytest.approx(-0.3, rel=1e-6)
+
+
+def test_feature_cell_keeps_the_feature_count_across_image_sizes():
+    assert feature_cell(24, 1242) == 24
+    assert feature_cell(24, 640) == 12
+    assert feature_cell(24, 2484) == 48
+    assert feature_cell(24, 200) == 8  # a floor: cells of a few pixels hold no corner worth matching
 
 
 def test_fit_rigid_2d():

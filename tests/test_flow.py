@@ -5,9 +5,10 @@ import numpy as np
 import pytest
 
 from twin.geometry import Camera, Intrinsics
-from twin.stages.flow import (EgoMotion, FlowConfig, FlowEngine, analyse, box_motion, compute_flow, cuboid_depth,
-                              draw_clusters, ego_flow_dbscan, fit_fundamental, flow_to_color, ground_flow,
-                              sample_flow, sampson_distance, static_flow)
+from twin.stages.flow import (EgoMotion, FlowConfig, FlowEngine, analyse, box_motion, box_tracks, compute_flow,
+                              cuboid_depth, draw_clusters, ego_flow_dbscan, fit_displacement,
+                              fit_fundamental, flow_to_color, ground_flow, sample_flow, sampson_distance,
+                              static_flow)
 
 from .golden import assert_golden
 
@@ -59,6 +60,59 @@ def test_dbscan_ego_flow_picks_the_background():
     np.testing.assert_allclose(ego.mean, [2.0, 0.5], atol=0.05)
     assert not ego.inliers[mover].any()
     assert (ego.labels[:20] == -2).all()
+
+
+def test_box_tracks_follow_the_box_content():
+    prev = texture(240, 400, 5)
+    M = np.float32([[1, 0, 2.5], [0, 1, -1.5]])  # everything moved right 2.5, up 1.5
+    cur = cv2.warpAffine(prev, M, (400, 240), borderMode=cv2.BORDER_REFLECT)
+    dense = np.zeros((120, 200, 2), np.float32)  # a poor guess: no motion at all (half resolution)
+    (uv, vec), (uv2, _) = box_tracks(cur, prev, [[100, 60, 220, 160], [390, 0, 399, 5]], dense, 0.5)
+    assert len(uv) >= 15 and len(uv2) == 0
+    assert (uv[:, 0] >= 112).all() and (uv[:, 0] <= 209).all()  # inside the shrunk box
+    np.testing.assert_allclose(np.median(vec, axis=0), [2.5, -1.5], atol=0.05)
+
+
+def test_common_flow_error_enters_the_displacement_covariance(asym_intrinsics):
+    """The covariance term for a flow error common to the box is that of the fit's own
+    response to shifting every flow vector alike."""
+    cam = camera(asym_intrinsics)
+    m = EgoMotion.from_ego(cam, 0.1, 10.0, 0.0)
+    center, size = [20.0, 2.0, 0.75], [3.9, 1.6, 1.5]
+    corners = np.array([[x, y, z] for x in (18.05, 21.95) for y in (1.2, 2.8) for z in (0.0, 1.5)])
+    c, _ = cam.project_ego(corners)
+    vv, uu = np.mgrid[c[:, 1].min() + 4:c[:, 1].max() - 4:3.0, c[:, 0].min() + 4:c[:, 0].max() - 4:3.0]
+    uv = np.column_stack((uu.ravel(), vv.ravel()))
+    z = cuboid_depth(cam, uv, center, size)
+    uv, z = uv[np.isfinite(z)], z[np.isfinite(z)]
+    flow = static_flow(cam, m, uv, z)
+    D0, C0, _ = fit_displacement(uv, flow, cam, m, z, sigma_min=0.1)
+    _, C1, _ = fit_displacement(uv, flow, cam, m, z, sigma_min=0.1, bias_px=0.5)
+    np.testing.assert_allclose(D0, [0.0, 0.0], atol=1e-6)
+    dC = C1 - C0
+    Du, _, _ = fit_displacement(uv, flow + [0.5, 0.0], cam, m, z, sigma_min=0.1)
+    Dv, _, _ = fit_displacement(uv, flow + [0.0, 0.5], cam, m, z, sigma_min=0.1)
+    np.testing.assert_allclose(np.outer(Du, Du) + np.outer(Dv, Dv), dC, rtol=0.05, atol=1e-6)
+
+
+def test_box_motion_uses_corner_tracks_when_there_are_enough(asym_intrinsics):
+    cam = camera(asym_intrinsics)
+    k = cam.intrinsics
+    m = EgoMotion.from_ego(cam, 0.1, 10.0, 0.0)
+    center, size = [15.0, 0.0, 0.75], [3.9, 1.6, 1.5]
+    corners = np.array([[x, y, z] for x in (13.05, 16.95) for y in (-0.8, 0.8) for z in (0.0, 1.5)])
+    c, _ = cam.project_ego(corners)
+    box = [c[:, 0].min(), c[:, 1].min(), c[:, 0].max(), c[:, 1].max()]
+    wrong = np.zeros((k.height, k.width, 2), np.float32)  # dense flow that saw nothing move
+    rng = np.random.default_rng(0)
+    uv = np.column_stack((rng.uniform(box[0] + 5, box[2] - 5, 30), rng.uniform(box[1] + 5, box[3] - 5, 30)))
+    tracks = (uv, static_flow(cam, m, uv, cuboid_depth(cam, uv, center, size)))
+    cub = (center, size, 0.0)
+    with_tracks = box_motion(wrong, 1.0, box, cam, np.zeros(2), None, m, None, cub, tracks=tracks)
+    dense = box_motion(wrong, 1.0, box, cam, np.zeros(2), None, m, None, cub, tracks=(uv[:5], tracks[1][:5]))
+    np.testing.assert_allclose(with_tracks.displacement, [0.0, 0.0], atol=0.05)  # at rest
+    assert dense.displacement[0] > 0.8  # too few tracks: the dense flow, which says it drives with the ego
+    assert with_tracks.n <= 30 < dense.n  # the tracks (less the ones on the road plane), not the grid
 
 
 def test_sampson_distance_matches_kornia():

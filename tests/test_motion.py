@@ -7,7 +7,8 @@ import pytest
 from twin.geometry import Camera, Intrinsics
 from twin.kitti import FRAME_INTERVAL
 from twin.stages.flow import BoxMotion
-from twin.stages.motion import MotionClassifier, MotionConfig, draw_motion, fit_velocity, label, visible_face_depth
+from twin.stages.motion import (Fit, MotionClassifier, MotionConfig, decide, draw_motion, fit_velocity, label,
+                                scale_cov, speed_significance, unexplained_velocity, visible_face_depth)
 from twin.stages.track import measurement_cov
 
 from .conftest import data_path
@@ -16,14 +17,16 @@ from .golden import assert_golden
 ORIGIN = np.array([0.0, 0.0])
 
 
-def drive(clf, frames, ego_speed, world_xy, cls="car", noise=0.0, dt=0.1, seed=0, flow=None):
-    """Feed one track; ``world_xy(t)`` its world position; returns the labels per frame."""
+def drive(clf, frames, ego_speed, world_xy, cls="car", noise=0.0, dt=0.1, seed=0, flow=None, scale=1.0, ego=None):
+    """Feed one track; ``world_xy(t)`` its world position, lifted ``scale`` times too far
+    from the camera; ``ego(i)`` the frame's ego motion (default: ``ego_speed``, straight);
+    returns the labels per frame."""
     rng = np.random.default_rng(seed)
     out = []
     for i in range(frames):
         t = i * dt
-        clf.advance(t, {"speed": ego_speed, "yaw_rate": 0.0})
-        p = np.asarray(world_xy(t)) - [ego_speed * t, 0.0]  # ego frame, straight road
+        clf.advance(t, {"speed": ego_speed, "yaw_rate": 0.0} if ego is None else ego(i))
+        p = (np.asarray(world_xy(t)) - [ego_speed * t, 0.0]) * scale  # ego frame, straight road
         z = p + rng.normal(0, noise * max(p[0], 1.0), 2) * [1.0, 0.1]
         fv = flow(t) if flow else None
         tm = clf.update(1, cls, t, z, measurement_cov(z, ORIGIN, 0.05), fv)
@@ -139,3 +142,69 @@ def test_cli_motion_eval_synthetic(tmp_path, capsys):
     m = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert m["state_count"] > 50 and 0.0 <= m["state_accuracy"] <= 1.0
     assert m["state_accuracy_by_label"]["moving"] >= 0.8
+
+
+def test_speed_significance_is_along_the_velocity():
+    # forward 3 ± 3 m/s, sideways 0.5 ± 0.05: the precise sideways drift must not make it significant
+    v, C = np.array([3.0, 0.5]), np.diag([9.0, 0.0025])
+    assert float(np.sqrt(v @ np.linalg.solve(C, v))) > 10  # the Mahalanobis norm would call it moving
+    assert speed_significance(v, C) == pytest.approx(1.0, rel=0.05)
+    assert speed_significance(np.zeros(2), C) == 0.0
+    assert Fit(v, C, 3, 0).significance == speed_significance(v, C)
+
+
+def test_correlated_flows_count_once_and_the_scale_error_does_not_average():
+    flows = [(t, np.array([3.0, 0.0]), np.eye(2) * 4.0) for t in np.arange(0.0, 1.0, 0.1)]
+    indep = fit_velocity(0.9, [], flows)
+    same = fit_velocity(0.9, [], flows, flow_correlation=1.0)
+    assert indep.cov[0, 0] == pytest.approx(0.4)  # ten independent ones
+    assert same.cov[0, 0] == pytest.approx(4.0)  # fully correlated: as one
+    S = scale_cov(np.array([10.0, 0.0]), 0.06)
+    np.testing.assert_allclose(S, [[0.36, 0.0], [0.0, 0.0]])
+    pos = [(t, np.array([20.0, 1.0]), np.eye(2) * 1e-4) for t in np.arange(0.0, 1.0, 0.1)]
+    f = fit_velocity(0.9, pos, extra_cov=S)
+    assert f.cov[0, 0] == pytest.approx(0.36, abs=1e-3) and f.cov[1, 1] < 1e-3
+
+
+def test_unexplained_velocity_of_a_scale_slide():
+    e, C = np.array([10.0, 0.0]), np.eye(2)
+    # a van lifted 29 % too near slides forward at 2.9 m/s: fully explained
+    np.testing.assert_allclose(unexplained_velocity(np.array([2.9, 0.0]), C, e, 0.35, 0.1), [0.0, 0.0], atol=1e-12)
+    # beyond the interval only the rest is left; sideways motion is never explained
+    np.testing.assert_allclose(unexplained_velocity(np.array([10.4, 0.3]), C, e, 0.35, 0.1), [6.9, 0.3])
+    np.testing.assert_allclose(unexplained_velocity(np.array([-3.0, 0.0]), C, e, 0.35, 0.1), [-2.0, 0.0])
+    np.testing.assert_allclose(unexplained_velocity(np.array([2.0, 1.0]), C, np.zeros(2), 0.35, 0.1), [2.0, 1.0])
+    fit = Fit(np.array([2.9, 0.0]), np.eye(2) * 0.01, 10, 0)
+    assert decide(None, fit, 2.0, 1.4, 2.0, 1.0) == "moving"
+    assert decide(None, fit, 2.0, 1.4, 2.0, 1.0, onset=np.zeros(2)) == "rest"
+    assert decide("moving", fit, 2.0, 1.4, 2.0, 1.0, onset=np.zeros(2)) == "moving"  # coming to rest: the fit
+
+
+def test_parked_van_lifted_too_near_stays_parked():
+    """A van lifted with the car prior reads about 29 % too near: at rest it appears to
+    drive along with the ego at 0.29 of its speed, in every frame the same."""
+    labels = drive(MotionClassifier(MotionConfig()), 30, 10.0, lambda t: (45.0, -3.0), noise=0.005, scale=0.71)
+    assert set(labels[3:]) == {"parked"}
+
+
+def test_car_moving_slowly_ahead_of_a_stopped_ego_is_moving():
+    # the scale interval scales with the ego's speed: with the ego at rest nothing is explained away
+    labels = drive(MotionClassifier(MotionConfig()), 30, 0.0, lambda t: (15.0 + 2.5 * t, 0.0), noise=0.005)
+    assert labels[-1] == "moving"
+
+
+def test_flow_biased_alike_in_every_frame_does_not_make_a_parked_car_move():
+    # dense flow on a weakly textured body: +3 m/s, the same in every frame, each claimed to ±2 m/s
+    flow = lambda t: (np.array([3.0, 0.3]), np.diag([4.0, 0.05]))  # noqa: E731
+    labels = drive(MotionClassifier(MotionConfig()), 30, 10.0, lambda t: (40.0, -3.0), noise=0.005, flow=flow)
+    assert set(labels[3:]) == {"parked"}
+
+
+def test_a_frame_without_ego_motion_keeps_the_history():
+    clf = MotionClassifier(MotionConfig())
+    ego = lambda i: None if i == 5 else {"speed": 10.0, "yaw_rate": 0.0}  # noqa: E731
+    drive(clf, 8, 10.0, lambda t: (30.0, 3.0), noise=0.005, ego=ego)
+    assert len(clf.tracks[1].positions) == 8
+    clf2 = MotionClassifier(MotionConfig(ego_hold=0.0))
+    drive(clf2, 8, 10.0, lambda t: (30.0, 3.0), noise=0.005, ego=ego)
+    assert len(clf2.tracks[1].positions) == 2  # the world frame was lost at frame 5
