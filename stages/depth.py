@@ -48,12 +48,14 @@ def box_pixel_range(box, shape: tuple[int, ...]) -> tuple[int, int, int, int] | 
 
 
 def sample_box(depth: np.ndarray, box, n: int = DEFAULT_SAMPLES,
-               rng: np.random.Generator | int | None = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+               rng: np.random.Generator | int | None = 0,
+               z_range: tuple[float, float] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Up to ``n`` random pixels ``(u, v, z)`` inside ``box`` with a valid depth.
 
-    Invalid pixels (NaN, inf, ``<= 0``) are dropped before drawing, so a box with at
-    least ``n`` valid pixels always yields ``n`` samples; one with fewer yields them all.
-    ``rng`` is a generator or a seed (the default seed 0 makes results reproducible).
+    Invalid pixels (NaN, inf, ``<= 0``, and outside ``z_range = (lo, hi)`` when given)
+    are dropped before drawing, so a box with at least ``n`` valid pixels always yields
+    ``n`` samples; one with fewer yields them all. ``rng`` is a generator or a seed (the
+    default seed 0 makes results reproducible).
     """
     r = box_pixel_range(box, depth.shape)
     empty = np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.float64)
@@ -61,7 +63,10 @@ def sample_box(depth: np.ndarray, box, n: int = DEFAULT_SAMPLES,
         return empty
     u0, v0, u1, v1 = r
     patch = np.asarray(depth[v0:v1, u0:u1], dtype=np.float64)
-    flat = np.flatnonzero(np.isfinite(patch) & (patch > 0))
+    ok = np.isfinite(patch) & (patch > 0)
+    if z_range is not None:
+        ok &= (patch >= z_range[0]) & (patch <= z_range[1])
+    flat = np.flatnonzero(ok)
     if flat.size == 0:
         return empty
     if flat.size > n:
@@ -123,12 +128,14 @@ def nearest_surface(z_sorted: np.ndarray, min_share: float = 0.2, gap: float = 0
 
 def near_face_depth(depth: np.ndarray, box, n: int = DEFAULT_SAMPLES, quantile: float = 0.15,
                     min_share: float = 0.2, gap: float = 0.08,
-                    rng: np.random.Generator | int | None = 0) -> float:
+                    rng: np.random.Generator | int | None = 0, z_range: tuple[float, float] | None = None) -> float:
     """Depth of the nearest part of the nearest surface in a box: a low ``quantile`` of
     :func:`nearest_surface`. Where a vehicle is seen obliquely its visible side spans its
     length, so the surface's middle depends on the viewing angle; its near end does not
-    (it is the near corner, what lifting places the box by). NaN without valid pixels."""
-    group = nearest_surface(np.sort(sample_box(depth, box, n, rng)[2]), min_share, gap)
+    (it is the near corner, what lifting places the box by). ``z_range`` keeps only
+    depths where the object can be (e.g. around its monocular range), so that a nearer
+    occluder in the box is not taken for it. NaN without valid pixels."""
+    group = nearest_surface(np.sort(sample_box(depth, box, n, rng, z_range)[2]), min_share, gap)
     return float(np.quantile(group, quantile)) if group.size else float("nan")
 
 

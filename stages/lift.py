@@ -67,8 +67,9 @@ def lift_ground(camera: Camera, boxes: np.ndarray, sizes: np.ndarray, truncated:
                 horizon_margin: float = 4.0, refine_size: bool = True, pitch_sigma: float = 0.015,
                 height_sigma: float | np.ndarray = 0.08, border: float = 2.0, extra_z: np.ndarray | None = None,
                 extra_sigma: np.ndarray | None = None) -> dict[str, np.ndarray]:
-    """3D centres ``(N, 3)``, sizes ``(N, 3)``, confidences ``(N,)`` and the camera depth
-    of the near face ``near_depth (N,)`` of road objects.
+    """3D centres ``(N, 3)``, sizes ``(N, 3)``, confidences ``(N,)``, the camera depth
+    of the near face ``near_depth (N,)`` of road objects and its expected error
+    ``near_sigma (N,)`` (m).
 
     Each object is a box of its class size aligned with the road. The depth of its near
     face comes from two cues fused by their expected errors: the bottom edge on the ground
@@ -86,7 +87,7 @@ def lift_ground(camera: Camera, boxes: np.ndarray, sizes: np.ndarray, truncated:
     n = len(boxes)
     if n == 0:
         return {"center": np.zeros((0, 3)), "size": np.zeros((0, 3)), "confidence": np.zeros(0),
-                "near_depth": np.zeros(0)}
+                "near_depth": np.zeros(0), "near_sigma": np.zeros(0)}
     k = camera.intrinsics
     hc = camera.height
     x1, y1, x2, y2 = boxes.T
@@ -136,7 +137,8 @@ def lift_ground(camera: Camera, boxes: np.ndarray, sizes: np.ndarray, truncated:
     centre = np.column_stack((foot[:, :2], sizes[:, 2] / 2))
     rel_sigma = 1.0 / np.sqrt(w_sum) / z_near
     conf = np.clip(1.0 - rel_sigma / 0.25, 0.05, 1.0) * np.where(truncated, 0.6, 1.0)
-    return {"center": centre, "size": sizes, "confidence": conf, "near_depth": z_near}
+    return {"center": centre, "size": sizes, "confidence": conf, "near_depth": z_near,
+            "near_sigma": 1.0 / np.sqrt(w_sum)}
 
 
 def lift_mounted(camera: Camera, boxes: np.ndarray, mount_height: float, part_height: float) -> tuple[np.ndarray, np.ndarray]:

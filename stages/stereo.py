@@ -67,6 +67,8 @@ class StereoConfig(StageConfig):
     box_keep: float = 0.5  # middle share of the sorted samples averaged
     disparity_sigma: float = 0.5  # px at matching resolution, the noise behind the depth uncertainty
     min_yaw_points: int = 40  # stereo points on an object needed to fit its yaw from shape
+    depth_gate: float = 3.0  # a box's stereo depth is taken within this many sigmas of its monocular range ...
+    depth_gate_floor: float = 0.25  # ... and at least this fraction of it
 
 
 @dataclass
@@ -319,12 +321,18 @@ def refine_objects(objects: list[dict], depth: np.ndarray, calib: Calibration, c
     if not lifted:
         return objects
     boxes = object_boxes(lifted)
-    z = np.array([near_face_depth(depth, b, cfg.box_samples) for b in boxes])
+    sizes = np.array([SIZE_PRIORS.get(o["cls"], SIZE_PRIORS["other"]) for o in lifted])
+    trunc = np.array([bool(o.get("truncated")) for o in lifted])
+    hs = height_sigmas([o["cls"] for o in lifted])
+    # the box's stereo depth is looked for only where the monocular cues allow the object
+    # to be: a nearer occluder (or the road) in a far object's box is not the object
+    mono = lift_ground(cam, boxes, sizes, trunc, height_sigma=hs)
+    gate = np.maximum(cfg.depth_gate * mono["near_sigma"], cfg.depth_gate_floor * mono["near_depth"])
+    z = np.array([near_face_depth(depth, b, cfg.box_samples, z_range=(zm - g, zm + g))
+                  for b, zm, g in zip(boxes, mono["near_depth"], gate)])
     # disparity noise (matching at `scale` coarsens it) plus a floor for the object's own extent
     sigma = np.hypot(stereo_depth_sigma(z, k.fx, calib.baseline, cfg.disparity_sigma / cfg.scale), 0.03 * z)
-    sizes = np.array([SIZE_PRIORS.get(o["cls"], SIZE_PRIORS["other"]) for o in lifted])
-    res = lift_ground(cam, boxes, sizes, np.array([bool(o.get("truncated")) for o in lifted]),
-                      height_sigma=height_sigmas([o["cls"] for o in lifted]), extra_z=z, extra_sigma=sigma)
+    res = lift_ground(cam, boxes, sizes, trunc, height_sigma=hs, extra_z=z, extra_sigma=sigma)
     out = {id(o): o for o in objects}
     for o, b, zi, ctr, size, conf in zip(lifted, boxes, z, res["center"], res["size"], res["confidence"]):
         new = dict(o, center=[round(float(x), 4) for x in ctr], size=[round(float(x), 4) for x in size],

@@ -8,7 +8,7 @@ import pytest
 from twin.runner import Runner
 from twin.sources import open_source
 from twin.stages import Lift, Stereo, Track
-from twin.stages.depth import robust_box_depth, surface_depth
+from twin.stages.depth import near_face_depth, robust_box_depth, sample_box, surface_depth
 from twin.stages.detect import Detect, DetectConfig
 from twin.synth import synthesize
 from twin.viewer.run_folder import read_ply_points
@@ -61,3 +61,33 @@ def test_surface_depth_ignores_background_in_a_loose_box():
     box = (20, 0, 80, 100)
     assert surface_depth(depth, box) == pytest.approx(12.0)
     assert robust_box_depth(depth, box) > 13.0  # the paper's middle mean is pulled away
+
+
+def test_near_face_depth_looks_only_where_the_object_can_be():
+    depth = np.full((100, 100), 50.0)  # a far object fills the box ...
+    depth[60:100, 0:100] = 20.0  # ... behind a nearer occluder covering its lower part
+    box = (0, 0, 99, 99)
+    assert near_face_depth(depth, box) == pytest.approx(20.0)  # the nearest surface: the occluder
+    assert near_face_depth(depth, box, z_range=(35.0, 70.0)) == pytest.approx(50.0)
+    assert np.isnan(near_face_depth(depth, box, z_range=(70.0, 90.0)))
+    u, v, z = sample_box(depth, box, 1000, z_range=(10.0, 30.0))
+    assert len(z) == 1000 and (v >= 60).all() and (z == 20.0).all()
+
+
+def test_stereo_refinement_is_not_taken_in_by_a_nearer_occluder():
+    """A far car's box holding a nearer car's roof: the stereo range stays near the car's own."""
+    from twin.calib import Calibration
+    from twin.geometry import Camera, Intrinsics
+    from twin.stages.lift import SIZE_PRIORS, lift_ground
+    from twin.stages.stereo import StereoConfig, refine_objects
+
+    cam = Camera.mounted(Intrinsics(720.0, 715.0, 610.0, 180.0, 1242, 375), 1.65, 0.0, 0.0, 0.0)
+    calib = Calibration(cam, baseline=0.54)
+    box = np.array([[580.0, 170.0, 640.0, 200.0]])
+    mono = lift_ground(cam, box, np.array([SIZE_PRIORS["car"]]), np.array([False]))["near_depth"][0]
+    depth = np.full((375, 1242), mono, np.float32)
+    depth[185:, :] = 0.4 * mono  # the occluder: far nearer than the monocular cues allow
+    obj = {"cls": "car", "box": dict(zip(("x1", "y1", "x2", "y2"), box[0].tolist())), "size": list(SIZE_PRIORS["car"])}
+    out = refine_objects([obj], depth, calib, StereoConfig())[0]
+    near = np.hypot(*out["center"][:2]) - SIZE_PRIORS["car"][0] / 2
+    assert near == pytest.approx(mono, rel=0.05)
