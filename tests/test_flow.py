@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from twin.geometry import Camera, Intrinsics
+from twin.geometry import Camera
 from twin.stages.flow import (EgoMotion, FlowConfig, FlowEngine, analyse, box_motion, box_tracks, compute_flow,
                               cuboid_depth, draw_clusters, ego_flow_dbscan, fit_displacement,
                               fit_fundamental, flow_to_color, ground_flow, sample_flow, sampson_distance,
@@ -95,14 +95,19 @@ def test_common_flow_error_enters_the_displacement_covariance(asym_intrinsics):
     np.testing.assert_allclose(np.outer(Du, Du) + np.outer(Dv, Dv), dC, rtol=0.05, atol=1e-6)
 
 
-def test_box_motion_uses_corner_tracks_when_there_are_enough(asym_intrinsics):
-    cam = camera(asym_intrinsics)
-    k = cam.intrinsics
+def car_ahead(cam):
+    """Ego at 10 m/s over 0.1 s and a car-sized box 15 m ahead: its motion, centre, size and 2D box."""
     m = EgoMotion.from_ego(cam, 0.1, 10.0, 0.0)
     center, size = [15.0, 0.0, 0.75], [3.9, 1.6, 1.5]
     corners = np.array([[x, y, z] for x in (13.05, 16.95) for y in (-0.8, 0.8) for z in (0.0, 1.5)])
-    c, _ = cam.project_ego(corners)
-    box = [c[:, 0].min(), c[:, 1].min(), c[:, 0].max(), c[:, 1].max()]
+    uv, _ = cam.project_ego(corners)
+    return m, center, size, [uv[:, 0].min(), uv[:, 1].min(), uv[:, 0].max(), uv[:, 1].max()]
+
+
+def test_box_motion_uses_corner_tracks_when_there_are_enough(asym_intrinsics):
+    cam = camera(asym_intrinsics)
+    k = cam.intrinsics
+    m, center, size, box = car_ahead(cam)
     wrong = np.zeros((k.height, k.width, 2), np.float32)  # dense flow that saw nothing move
     rng = np.random.default_rng(0)
     uv = np.column_stack((rng.uniform(box[0] + 5, box[2] - 5, 30), rng.uniform(box[1] + 5, box[3] - 5, 30)))
@@ -172,11 +177,7 @@ def test_box_motion_tells_a_car_driving_with_the_ego_from_a_parked_one(asym_intr
     says it should expand, so its world displacement is the ego's."""
     cam = camera(asym_intrinsics)
     k = cam.intrinsics
-    m = EgoMotion.from_ego(cam, 0.1, 10.0, 0.0)
-    center, size = [15.0, 0.0, 0.75], [3.9, 1.6, 1.5]
-    corners = np.array([[x, y, z] for x in (13.05, 16.95) for y in (-0.8, 0.8) for z in (0.0, 1.5)])
-    uv, _ = cam.project_ego(corners)
-    box = [uv[:, 0].min(), uv[:, 1].min(), uv[:, 0].max(), uv[:, 1].max()]
+    m, center, size, box = car_ahead(cam)
     vv, uu = np.mgrid[0:k.height, 0:k.width].astype(np.float64)
     pix = np.column_stack((uu.ravel(), vv.ravel()))
     z = cuboid_depth(cam, pix, center, size)
