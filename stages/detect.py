@@ -38,6 +38,7 @@ class DetectConfig(StageConfig):
     tile_aspect: float = 1.35  # nanodet: tile width over height (3 tiles for 1242x375 instead of 5)
     full_frame: bool = False  # nanodet: one more squashed pass over the whole frame (large near objects)
     min_height: float = 8.0  # px; smaller boxes are noise at any range that matters
+    drop_parts: bool = True  # drop people / bikes that are part of a vehicle's box (see drop_vehicle_parts)
 
 
 @dataclass(frozen=True)
@@ -50,6 +51,32 @@ class Detections:
 
     def __len__(self) -> int:
         return len(self.classes)
+
+
+VEHICLES = ("car", "truck", "bus")
+PART_PRONE = ("person", "bicycle", "motorcycle")
+
+
+def drop_vehicle_parts(det: Detections, share: float = 0.85) -> Detections:
+    """Without the person / bike detections that are parts of a vehicle: a box lying at
+    least ``share`` inside a higher-scoring car, truck or bus box without reaching above
+    its top. A detector sees people in tail lights and mirrors; a real person behind a
+    vehicle is taller than it and shows above its roof, and one in front of it is nearer
+    and larger, so neither lies inside its box."""
+    b = det.boxes
+    veh = np.array([c in VEHICLES for c in det.classes], bool)
+    cand = np.array([c in PART_PRONE for c in det.classes], bool)
+    if not (veh.any() and cand.any()):
+        return det
+    p, v = b[cand], b[veh]
+    iw = np.clip(np.minimum(p[:, None, 2], v[None, :, 2]) - np.maximum(p[:, None, 0], v[None, :, 0]), 0, None)
+    ih = np.clip(np.minimum(p[:, None, 3], v[None, :, 3]) - np.maximum(p[:, None, 1], v[None, :, 1]), 0, None)
+    area = np.maximum((p[:, 2] - p[:, 0]) * (p[:, 3] - p[:, 1]), 1e-9)
+    inside = (iw * ih / area[:, None] >= share) & (p[:, None, 1] >= v[None, :, 1]) & \
+        (det.scores[veh][None, :] > det.scores[cand][:, None])
+    keep = np.ones(len(det), bool)
+    keep[np.flatnonzero(cand)[inside.any(axis=1)]] = False
+    return Detections(b[keep], det.scores[keep], [c for c, k in zip(det.classes, keep) if k])
 
 
 def to_scene(det: Detections, width: int, height: int, margin: float = 2.0) -> dict:
@@ -176,7 +203,8 @@ class Detect(Stage):
         net = self._network()
         boxes, scores, ids = net.detect(image, score_threshold=c.score_threshold, iou=c.iou)
         classes = [COCO_TO_TWIN.get(net.class_names[i], "other") for i in ids.tolist()]
-        return Detections(boxes.astype(np.float64), scores.astype(np.float64), classes)
+        det = Detections(boxes.astype(np.float64), scores.astype(np.float64), classes)
+        return drop_vehicle_parts(det) if c.drop_parts else det
 
     def process(self, ctx: Context) -> dict:
         c = self.config

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from twin.errors import InputError
-from twin.stages.detect import BoxFiles, Detect, DetectConfig, Detections, frame_key, to_scene
+from twin.stages.detect import BoxFiles, Detect, DetectConfig, Detections, drop_vehicle_parts, frame_key, to_scene
 from twin.stages.detectors.yolo import decode, letterbox, parse_names
 
 from .conftest import data_path
@@ -113,3 +113,22 @@ def test_bundled_nanodet_finds_kitti_cars():
     from twin.stages.track import box_iou
 
     assert box_iou(cars, np.array([[614.2, 181.8, 727.3, 284.8]])).max() > 0.7
+
+
+@pytest.mark.parametrize("person, score, dropped", [
+    ((170, 130, 190, 180), 0.4, True),  # a tail light read as a person, inside the car's box
+    ((170, 80, 190, 180), 0.4, False),  # a person behind the car shows above its roof
+    ((150, 110, 260, 230), 0.4, False),  # a person in front of it, nearer and larger
+    ((170, 130, 190, 180), 0.9, False),  # the part outscores the car: not decided here
+    ((240, 130, 270, 180), 0.4, False),  # only half inside
+])
+def test_drop_vehicle_parts(person, score, dropped):
+    det = Detections(np.array([[100, 100, 250, 200], person], np.float64), np.array([0.8, score]), ["car", "person"])
+    out = drop_vehicle_parts(det)
+    assert out.classes == (["car"] if dropped else ["car", "person"])
+    assert len(out.boxes) == len(out.scores) == len(out)
+
+
+def test_drop_vehicle_parts_without_vehicles_keeps_everything():
+    det = Detections(np.array([[0, 0, 10, 30], [2, 2, 8, 20]], np.float64), np.array([0.5, 0.4]), ["person", "bicycle"])
+    assert drop_vehicle_parts(det) is det
