@@ -19,6 +19,7 @@ from twin.kitti import KITTI_TO_TWIN, read_object_labels, read_tracking_labels
 from twin.stage import Context, Stage, StageConfig
 
 from .draw import draw_boxes
+from .track import box_area, box_intersection
 
 # COCO name -> twin class; every other COCO class becomes "other"
 COCO_TO_TWIN = {"person": "person", "bicycle": "bicycle", "car": "car", "motorcycle": "motorcycle",
@@ -69,11 +70,8 @@ def drop_vehicle_parts(det: Detections, share: float = 0.85) -> Detections:
     if not (veh.any() and cand.any()):
         return det
     p, v = b[cand], b[veh]
-    iw = np.clip(np.minimum(p[:, None, 2], v[None, :, 2]) - np.maximum(p[:, None, 0], v[None, :, 0]), 0, None)
-    ih = np.clip(np.minimum(p[:, None, 3], v[None, :, 3]) - np.maximum(p[:, None, 1], v[None, :, 1]), 0, None)
-    area = np.maximum((p[:, 2] - p[:, 0]) * (p[:, 3] - p[:, 1]), 1e-9)
-    inside = (iw * ih / area[:, None] >= share) & (p[:, None, 1] >= v[None, :, 1]) & \
-        (det.scores[veh][None, :] > det.scores[cand][:, None])
+    inside = (box_intersection(p, v) / np.maximum(box_area(p), 1e-9)[:, None] >= share) & \
+        (p[:, None, 1] >= v[None, :, 1]) & (det.scores[veh][None, :] > det.scores[cand][:, None])
     keep = np.ones(len(det), bool)
     keep[np.flatnonzero(cand)[inside.any(axis=1)]] = False
     return Detections(b[keep], det.scores[keep], [c for c, k in zip(det.classes, keep) if k])

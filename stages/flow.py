@@ -434,7 +434,6 @@ def fit_displacement(uv: np.ndarray, vec: np.ndarray, camera: Camera, motion: Eg
     D = np.zeros(2)
     w = np.ones(2 * n)
     sigma = 1.0
-    J = np.zeros((2 * n, 2))
     for it in range(iters):
         Xp = X1p - B @ D
         iz = 1.0 / np.maximum(Xp[:, 2], 1e-6)
@@ -466,8 +465,7 @@ def fit_displacement(uv: np.ndarray, vec: np.ndarray, camera: Camera, motion: Eg
     used = float(w.sum()) / 2
     if used < 4:
         return None
-    Jw = J * w[:, None]
-    Ninv = np.linalg.inv(Jw.T @ J)
+    Ninv = np.array([[d, -b], [-b, a]]) / det  # the last step's normal matrix, inverted
     cov = Ninv * sigma**2 * correlation
     if bias_px > 0:
         # a shift b of every flow vector moves every x_prev by −b: the residuals by +b

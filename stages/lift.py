@@ -135,10 +135,9 @@ def lift_ground(camera: Camera, boxes: np.ndarray, sizes: np.ndarray, truncated:
         sizes[:, 2] = np.where(use_ground & use_height,
                                np.clip(h_obs, 0.75 * sizes[:, 2], 1.35 * sizes[:, 2]), sizes[:, 2])
     centre = np.column_stack((foot[:, :2], sizes[:, 2] / 2))
-    rel_sigma = 1.0 / np.sqrt(w_sum) / z_near
-    conf = np.clip(1.0 - rel_sigma / 0.25, 0.05, 1.0) * np.where(truncated, 0.6, 1.0)
-    return {"center": centre, "size": sizes, "confidence": conf, "near_depth": z_near,
-            "near_sigma": 1.0 / np.sqrt(w_sum)}
+    near_sigma = 1.0 / np.sqrt(w_sum)
+    conf = np.clip(1.0 - near_sigma / z_near / 0.25, 0.05, 1.0) * np.where(truncated, 0.6, 1.0)
+    return {"center": centre, "size": sizes, "confidence": conf, "near_depth": z_near, "near_sigma": near_sigma}
 
 
 def lift_mounted(camera: Camera, boxes: np.ndarray, mount_height: float, part_height: float) -> tuple[np.ndarray, np.ndarray]:

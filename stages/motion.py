@@ -67,7 +67,7 @@ from twin.geometry import Camera
 from twin.stage import Context, Stage, StageConfig
 
 from .flow import BoxMotion, EgoMotion, box_motion, flow_result
-from .lift import HEIGHT_SIGMA
+from .lift import HEIGHT_SIGMA, height_sigmas
 from .track import measurement_cov
 
 VEHICLES = {"car", "truck", "bus", "motorcycle"}
@@ -333,7 +333,7 @@ class MotionClassifier:
         """Relative range scale error of lifting for a class: ``scale_sigma`` (cars,
         people, bikes), more for classes whose real heights spread more around their prior
         (:data:`stages.lift.HEIGHT_SIGMA`: trucks run from pickups to box trucks)."""
-        h = HEIGHT_SIGMA.get(cls, HEIGHT_SIGMA["other"])
+        h = float(height_sigmas([cls])[0])
         return self.cfg.scale_sigma * max(h / HEIGHT_SIGMA["car"], 1.0)
 
     def thresholds(self, cls: str) -> tuple[float, float]:

@@ -50,14 +50,23 @@ class TrackState:
     was_moving: bool = False
 
 
-def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Pairwise IoU of ``(N, 4)`` and ``(M, 4)`` xyxy boxes."""
+def box_area(x: np.ndarray) -> np.ndarray:
+    """Areas of xyxy boxes ``(..., 4)``."""
+    return (x[..., 2] - x[..., 0]) * (x[..., 3] - x[..., 1])
+
+
+def box_intersection(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Pairwise intersection areas ``(N, M)`` of ``(N, 4)`` and ``(M, 4)`` xyxy boxes."""
     a, b = a.reshape(-1, 1, 4), b.reshape(1, -1, 4)
     w = np.clip(np.minimum(a[..., 2], b[..., 2]) - np.maximum(a[..., 0], b[..., 0]), 0, None)
     h = np.clip(np.minimum(a[..., 3], b[..., 3]) - np.maximum(a[..., 1], b[..., 1]), 0, None)
-    inter = w * h
-    area = lambda x: (x[..., 2] - x[..., 0]) * (x[..., 3] - x[..., 1])  # noqa: E731
-    return inter / np.maximum(area(a) + area(b) - inter, 1e-9)
+    return w * h
+
+
+def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Pairwise IoU of ``(N, 4)`` and ``(M, 4)`` xyxy boxes."""
+    inter = box_intersection(a, b)
+    return inter / np.maximum(box_area(a.reshape(-1, 1, 4)) + box_area(b.reshape(1, -1, 4)) - inter, 1e-9)
 
 
 def measurement_cov(xy: np.ndarray, origin: np.ndarray, rel_sigma: float, confidence: float = 1.0) -> np.ndarray:
