@@ -104,13 +104,15 @@ def robust_box_depth(depth: np.ndarray, box, n: int = DEFAULT_SAMPLES,
 
 def surface_depth(depth: np.ndarray, box, n: int = DEFAULT_SAMPLES, keep_fraction: float = DEFAULT_KEEP,
                   min_share: float = 0.2, gap: float = 0.08,
-                  rng: np.random.Generator | int | None = 0) -> float:
+                  rng: np.random.Generator | int | None = 0, z_range: tuple[float, float] | None = None) -> float:
     """Depth of the nearest surface that fills at least ``min_share`` of a box: the sorted
     samples split where consecutive depths jump by more than ``gap`` (relative), the first
     large enough group's middle ``keep_fraction`` averaged. Unlike :func:`robust_box_depth`
     it is not pulled away by background that a loose box takes in (a car's box reaching up
-    to the bus behind it). NaN when the box has no valid pixel."""
-    group = nearest_surface(np.sort(sample_box(depth, box, n, rng)[2]), min_share, gap)
+    to the bus behind it); unlike :func:`near_face_depth` it is no low quantile, which
+    disparity noise pulls nearer (by about one pixel's noise, 10 % at 5 px disparity).
+    ``z_range`` as in :func:`sample_box`. NaN when the box has no valid pixel."""
+    group = nearest_surface(np.sort(sample_box(depth, box, n, rng, z_range)[2]), min_share, gap)
     return middle_mean(group, keep_fraction) if group.size else float("nan")
 
 
@@ -187,6 +189,16 @@ def stereo_depth_sigma(z, focal: float, baseline: float, disparity_sigma: float 
     z = np.asarray(z, dtype=np.float64)
     out = z * z * disparity_sigma / (focal * baseline)
     return float(out) if out.ndim == 0 else out
+
+
+def box_statistic_sigma(pixel_sigma, box, scale: float = 1.0, block_size: int = 5):
+    """Error of a statistic of many disparities in a box (a median, a middle mean) from
+    the error ``pixel_sigma`` of one: the matcher's blocks of ``block_size`` px at matching
+    resolution ``scale`` err independently of each other, the pixels of one block
+    together, so the box holds about ``area / block_size²`` independent errors."""
+    x1, y1, x2, y2 = (float(b) for b in box)
+    blocks = max((x2 - x1) * scale * (y2 - y1) * scale / block_size**2, 1.0)
+    return pixel_sigma / math.sqrt(blocks)
 
 
 def ground_range_sigma(z, camera_height: float, pitch_sigma: float = 0.01,

@@ -46,6 +46,15 @@ moving slowly along the ego's direction: with the ego at 10 m/s, a car ahead set
 or first seen at under about 5 m/s, or a pedestrian walking along at 1.3 m/s, reads as
 at rest.
 
+**Stereo measures that scale error** where the stereo stage ran: per track, the log ratio
+of the lifted to the stereo depth of its box (the nearest surface's middle, from boxes no
+nearer object's box overlaps), over ``scale_window``, gives a posterior of ``ε`` with the
+class prior (:func:`scale_estimate`). The fit's velocity is corrected by ``ε̂·v_cam`` and
+the scale term shrinks to the posterior's. Positions and flow depths both stay lifted
+(stereo-fused ranges err differently, with range, and would look like motion). People and
+bikes are fitted over ``slow_window`` (two strides: a gait sways the box, and so the
+lifted range, about once a second).
+
 Direction: in the image ``θ = atan2(−v_r, u_r)`` of the residual flow (the report's
 formula, up positive); in 3D the heading of the world velocity, written as the object's
 ``yaw`` while it moves.
@@ -59,7 +68,7 @@ left); angles rad.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -68,7 +77,8 @@ from twin.stage import Context, Stage, StageConfig
 
 from .flow import BoxMotion, EgoMotion, box_motion, flow_result
 from .lift import HEIGHT_SIGMA, height_sigmas
-from .track import measurement_cov
+from .stereo import stereo_result
+from .track import box_intersection, measurement_cov
 
 VEHICLES = {"car", "truck", "bus", "motorcycle"}
 SLOW = {"person", "bicycle"}  # at rest they are "stopped", never "parked"
@@ -77,6 +87,7 @@ SLOW = {"person", "bicycle"}  # at rest they are "stopped", never "parked"
 @dataclass
 class MotionConfig(StageConfig):
     window: float = 1.0  # s of history in the velocity fit
+    slow_window: float = 2.0  # s for people and bikes: two strides, over which a gait's sway averages out
     min_measurements: int = 3  # positions before a track without flow evidence gets a state
     vehicle_on: float = 2.0  # m/s: a vehicle at rest turns moving above this ...
     vehicle_off: float = 1.4  # ... and a moving one comes to rest below this
@@ -93,6 +104,10 @@ class MotionConfig(StageConfig):
     flow_rel_sigma: float = 0.3  # relative error of flow displacements (depth, shape, textureless bodies)
     flow_correlation: float = 0.5  # correlation of a track's flow velocity errors from frame to frame
     box_tracks: bool = True  # flow from Lucas-Kanade tracks of the box's corners (dense flow where too few)
+    use_stereo: bool = True  # measure each track's range scale against stereo box depths (when stereo ran)
+    scale_window: float = 2.0  # s of lifted-over-stereo depth ratios in a track's scale estimate
+    scale_correlation: float = 0.6  # lag-1 correlation of those ratios' errors (measured 0.4-0.6 on synthetic)
+    stereo_scale_floor: float = 0.03  # relative error of a stereo box depth no window averages (which surface)
     max_gap: float = 1.0  # s: history older than this when a track reappears is dropped
     ego_hold: float = 0.3  # s: frames without ego motion this soon after the last keep its motion
     prior_dof: float = 4.0  # weight (degrees of freedom) of the nominal noise against the fit's residuals
@@ -105,6 +120,7 @@ class TrackMotion:
     cls: str
     positions: list = field(default_factory=list)  # (t, xy (2,), cov (2, 2)) in the world frame
     flows: list = field(default_factory=list)  # (t, v (2,), cov (2, 2)) world velocities from flow
+    scales: list = field(default_factory=list)  # (t, ln(lifted / stereo depth), variance)
     state: str | None = None  # None (undecided), "moving", "rest"
     was_moving: bool = False
     last_seen: float = 0.0
@@ -217,6 +233,34 @@ def fit_velocity(t: float, positions: list, flows: list = (), prior_dof: float |
     return Fit(x[2:], C, n_p, n_f)
 
 
+def scale_estimate(ratios: list, prior_sigma: float, correlation: float, floor: float = 0.0,
+                   allowed: tuple[float, float] | None = None) -> tuple[float, float] | None:
+    """Posterior mean and standard deviation of a track's range scale error ``ε`` (lifted
+    depth ``(1 + ε)`` times the true one) from its log ratios of lifted to stereo depth
+    ``(t, ln(z_lift / z_stereo), variance)``, and the class prior ``N(0, prior_sigma²)``;
+    None without ratios or when they contradict the prior (stereo then saw something else:
+    an occluder, the road).
+
+    The ratios' errors drift slowly (the same surfaces are matched frame after frame): as
+    an AR(1) series of lag-1 correlation ``φ``, ``n`` of them count as ``n (1 − φ) / (1 +
+    φ)``; ``floor`` is the part that never averages away. They pass when within 3 sigmas
+    of the prior, or of the interval ``allowed`` where the class's scale errors are not
+    centred (cars include vans)."""
+    if not ratios:
+        return None
+    e = np.array([r[1] for r in ratios], np.float64)
+    w = 1.0 / np.array([r[2] for r in ratios], np.float64)
+    n = len(e)
+    mean = float((w * e).sum() / w.sum())
+    n_eff = max(n * (1.0 - correlation) / (1.0 + correlation), 1.0)
+    var = n / n_eff / float(w.sum()) + floor**2
+    lo, hi = allowed if allowed is not None else (0.0, 0.0)
+    if abs(mean - min(max(mean, lo), hi)) > 3.0 * math.sqrt(var + (0.0 if allowed else prior_sigma**2)):
+        return None
+    post_var = 1.0 / (1.0 / prior_sigma**2 + 1.0 / var)
+    return post_var / var * mean, math.sqrt(post_var)
+
+
 def unexplained_velocity(v: np.ndarray, cov: np.ndarray, ego_velocity: np.ndarray, near: float,
                          far: float) -> np.ndarray:
     """The part of a fitted world velocity ``v`` that no range scale error of lifting in
@@ -281,8 +325,8 @@ def pre_track_objects(ctx: Context) -> list[dict]:
 
     The classifier's noise model is that of ground-plane lifting; stereo-refined positions
     (the stereo stage's fragment) made parked cars look moving on synthetic sequences
-    (state accuracy 0.62 against 0.73), so they are not used here until the model covers
-    them."""
+    (state accuracy 0.62 against 0.73): stereo enters as a measurement of the lifted
+    ranges' scale instead (:meth:`Motion.stereo_scales`)."""
     return ctx.outputs.get("lift", {}).get("objects", [])
 
 
@@ -341,10 +385,11 @@ class MotionClassifier:
         return (c.slow_on, c.slow_off) if cls in SLOW else (c.vehicle_on, c.vehicle_off)
 
     def update(self, track_id: int, cls: str, t: float, xy: np.ndarray | None, cov: np.ndarray | None,
-               flow_v: tuple[np.ndarray, np.ndarray] | None = None, direction: float | None = None) -> TrackMotion:
+               flow_v: tuple[np.ndarray, np.ndarray] | None = None, direction: float | None = None,
+               scale: tuple[float, float] | None = None) -> TrackMotion:
         """Add one frame's evidence for a track (``xy``/``cov``: raw ego-frame ground
-        position, None to add none; ``flow_v``: world velocity and covariance in ego axes)
-        and run the test."""
+        position, None to add none; ``flow_v``: world velocity and covariance in ego axes;
+        ``scale``: ``ln(lifted / stereo depth)`` and its variance) and run the test."""
         c = self.cfg
         tm = self.tracks.get(track_id)
         if tm is None:
@@ -352,15 +397,24 @@ class MotionClassifier:
         elif t - tm.last_seen > c.max_gap:
             tm.positions.clear()
             tm.flows.clear()
+            tm.scales.clear()
         tm.cls, tm.last_seen = cls, t
         if direction is not None:
             tm.direction = direction
-        horizon = t - c.window + 1e-6
+        horizon = t - (c.slow_window if cls in SLOW else c.window) + 1e-6
         tm.positions = [p for p in tm.positions if p[0] > horizon]
         tm.flows = [f for f in tm.flows if f[0] > horizon]
         if xy is not None and self.world_ok:
             tm.positions.append((t, *self.to_world(np.asarray(xy, np.float64), np.asarray(cov, np.float64))))
-        systematic = scale_cov(self.velocity, self.scale_sigma(cls))
+        if scale is not None:
+            tm.scales.append((t, *scale))
+        tm.scales = [r for r in tm.scales if r[0] > t - c.scale_window + 1e-6]
+        # the range scale error: measured against stereo where it can be, else the prior's
+        sigma = self.scale_sigma(cls)
+        est = scale_estimate(tm.scales, sigma, c.scale_correlation, c.stereo_scale_floor,
+                             (-c.scale_near, c.scale_far) if cls == "car" else None)
+        bias, sigma = est if est is not None else (0.0, sigma)
+        systematic = scale_cov(self.velocity, sigma)
         if flow_v is not None and self.world_ok:
             R = rot2(float(self.pose[2]))
             v, C = R @ flow_v[0], R @ flow_v[1] @ R.T
@@ -381,6 +435,8 @@ class MotionClassifier:
         fit = fit_velocity(t, tm.positions, tm.flows, c.prior_dof, c.flow_correlation, systematic)
         if fit is None:
             return tm
+        if bias:  # an object lifted ε too far seems to move by −ε·v_cam more than it does
+            fit = replace(fit, v=fit.v + bias * self.velocity)
         on, off = self.thresholds(cls)
         onset = None
         if cls == "car":  # one prior for cars to vans: a van at rest reads too near
@@ -428,7 +484,7 @@ class Motion(Stage):
     name = "motion"
     Config = MotionConfig
     requires = ("track",)
-    after = ("flow", "ego")
+    after = ("flow", "ego", "stereo")
     stateful = True
 
     def __init__(self, config: MotionConfig | None = None) -> None:
@@ -453,6 +509,8 @@ class Motion(Stage):
         tracked = [o for o in objects if o.get("track_id") is not None and o.get("box") is not None]
         boxes = [[o["box"][k] for k in ("x1", "y1", "x2", "y2")] for o in tracked]
         corner_tracks = fr.box_tracks(boxes) if fr is not None and c.box_tracks and boxes else None
+        stereo_ran = stereo_result(ctx) is not None
+        scales = self.stereo_scales(ctx, tracked, raw) if c.use_stereo and stereo_ran else {}
         for i, o in enumerate(tracked):
             tid = o["track_id"]
             r = raw.get(_key(o["box"]), o)
@@ -466,11 +524,15 @@ class Motion(Stage):
             if fr is not None:
                 box = boxes[i]
                 depth = cuboid = None
-                if o.get("center") is not None:
-                    if o.get("size"):
-                        cuboid = (o["center"], o["size"], o.get("yaw") or 0.0)
+                # the flow's depths from the same lifting as the positions, so that both
+                # share one range scale error: the track's (filtered) lifted box, or the
+                # raw one where stereo refined the track's (its ranges err differently)
+                src = r if stereo_ran else o
+                if src.get("center") is not None:
+                    if src.get("size"):
+                        cuboid = (src["center"], src["size"], o.get("yaw") or 0.0)
                     else:
-                        depth = visible_face_depth(cam, o["center"], None, None)
+                        depth = visible_face_depth(cam, src["center"], None, None)
                 bm = box_motion(fr.flow, fr.scale, box, cam, fr.ego.mean, fr.F, motion, depth, cuboid,
                                 c.flow_rel_sigma, tracks=corner_tracks[i] if corner_tracks else None)
                 if bm is not None:
@@ -478,7 +540,7 @@ class Motion(Stage):
                     direction = bm.direction
                     if not o.get("truncated"):
                         flow_v = flow_velocity(bm, cam, dt)
-            tm = self.classifier.update(tid, o["cls"], t, xy, cov, flow_v, direction)
+            tm = self.classifier.update(tid, o["cls"], t, xy, cov, flow_v, direction, scales.get(i))
             o["motion"] = label(tm)
             h = self.classifier.heading(tm)
             if h is not None and o["cls"] in VEHICLES | SLOW:
@@ -487,6 +549,38 @@ class Motion(Stage):
         if ctx.frame.load_image is not None:
             ctx.debug("motion", lambda: draw_motion(ctx.frame.image, objects, self.last))
         return {"objects": objects}
+
+    def stereo_scales(self, ctx: Context, tracked: list[dict], raw: dict) -> dict[int, tuple[float, float]]:
+        """Per index into ``tracked``: ``ln(lifted / stereo depth)`` of its box and the
+        variance of that log ratio, where the stereo stage ran this frame. Left out: boxes
+        cut by the border and boxes that overlap a nearer object's box (lower bottom
+        edge), whose pixels partly show that object. The stereo statistic is the nearest
+        surface's middle (:func:`stages.depth.surface_depth`), not a near quantile, which
+        disparity noise biases nearer."""
+        from .depth import box_statistic_sigma, surface_depth
+        from .stereo import gated_box_depths, object_boxes
+
+        res = stereo_result(ctx)
+        if res is None or not tracked:
+            return {}
+        boxes = object_boxes(tracked)
+        inter = box_intersection(boxes, boxes)
+        np.fill_diagonal(inter, 0.0)
+        overlapped = ((inter > 0) & (boxes[None, :, 3] > boxes[:, None, 3])).any(axis=1)
+        use = [i for i, o in enumerate(tracked) if not overlapped[i] and not o.get("truncated")]
+        if not use:
+            return {}
+        lifted = [raw.get(_key(tracked[i]["box"]), tracked[i]) for i in use]
+        z_mono, z_stereo, sigma = gated_box_depths(lifted, res.depth, ctx.calib, res.config, surface_depth)
+        # the lifted depth's own frame-to-frame noise adds to the stereo depth's
+        range_sigma = self.config.range_sigma
+        out = {}
+        cfg = res.config
+        for i, zm, zs, sg in zip(use, z_mono, z_stereo, sigma):
+            if np.isfinite(zs) and zs > 0 and np.isfinite(zm) and zm > 0:
+                sg = box_statistic_sigma(sg, boxes[i], cfg.scale, cfg.block_size)
+                out[i] = (math.log(zm / zs), (sg / zs) ** 2 + range_sigma**2)
+        return out
 
     def state_dict(self) -> dict:
         return self.classifier.state()

@@ -79,6 +79,7 @@ class StereoResult:
     depth: np.ndarray  # (H, W) float32, m, NaN unknown
     xyz: np.ndarray  # (N, 3) float32, ego frame, m
     rgb: np.ndarray  # (N, 3) uint8, RGB
+    config: "StereoConfig"  # the settings it was computed with (its error model for later stages)
 
 
 def has_ximgproc() -> bool:
@@ -284,7 +285,7 @@ class Stereo(Stage):
         disp = self.matcher(left.shape[1]).compute(left, right, cfg.scale)
         depth = depth_from_disparity(disp, calib.camera.intrinsics.fx, rig.baseline, rig.doffs)
         xyz, rgb = point_cloud(disp, left, calib, cfg.cloud_stride, cfg.max_depth, cfg.cloud_max_points)
-        return StereoResult(disp, depth, xyz, rgb)
+        return StereoResult(disp, depth, xyz, rgb, cfg)
 
     def process(self, ctx: Context) -> dict:
         right = ctx.frame.right
@@ -308,15 +309,38 @@ def object_boxes(objects: list[dict]) -> np.ndarray:
     return np.array([[o["box"][k] for k in ("x1", "y1", "x2", "y2")] for o in objects]).reshape(-1, 4)
 
 
+def gated_box_depths(objects: list[dict], depth: np.ndarray, calib: Calibration, cfg: StereoConfig,
+                     statistic) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per object (each with a ``box``): the monocular near-face depth of lifting, the
+    box's stereo depth by ``statistic(depth, box, n, z_range=...)`` (a function of
+    :mod:`stages.depth`; NaN where none) and the error one pixel's disparity noise gives
+    it (matching at ``scale`` coarsens it), all ``(N,)`` m.
+
+    The stereo depth is looked for only where the monocular cues allow the object to be
+    (within ``depth_gate`` sigmas, at least ``depth_gate_floor`` of its range): a nearer
+    occluder (or the road) in a far object's box is not the object."""
+    from .depth import stereo_depth_sigma
+    from .lift import SIZE_PRIORS, height_sigmas, lift_ground
+
+    boxes = object_boxes(objects)
+    classes = [o["cls"] for o in objects]
+    mono = lift_ground(calib.camera, boxes, np.array([SIZE_PRIORS.get(c, SIZE_PRIORS["other"]) for c in classes]),
+                       np.array([bool(o.get("truncated")) for o in objects], bool), height_sigma=height_sigmas(classes))
+    gate = np.maximum(cfg.depth_gate * mono["near_sigma"], cfg.depth_gate_floor * mono["near_depth"])
+    z = np.array([statistic(depth, b, cfg.box_samples, z_range=(zm - g, zm + g))
+                  for b, zm, g in zip(boxes, mono["near_depth"], gate)], np.float64).reshape(-1)
+    sigma = stereo_depth_sigma(z, calib.camera.intrinsics.fx, calib.baseline, cfg.disparity_sigma / cfg.scale)
+    return mono["near_depth"], z, sigma
+
+
 def refine_objects(objects: list[dict], depth: np.ndarray, calib: Calibration, cfg: StereoConfig) -> list[dict]:
     """Objects with their range fused from stereo (robust box depth) and the ground-plane
     cues, and a yaw from the shape of their stereo points seen from above where enough
     points exist. Convention: ego frame, metres, radians."""
-    from .depth import fit_rectangle, near_face_depth, pixel_point, sample_box, stereo_depth_sigma
+    from .depth import fit_rectangle, near_face_depth, pixel_point, sample_box
     from .lift import SIZE_PRIORS, height_sigmas, lift_ground
 
     cam = calib.camera
-    k = cam.intrinsics
     lifted = [o for o in objects if o.get("box") and o.get("size")]
     if not lifted:
         return objects
@@ -324,14 +348,8 @@ def refine_objects(objects: list[dict], depth: np.ndarray, calib: Calibration, c
     sizes = np.array([SIZE_PRIORS.get(o["cls"], SIZE_PRIORS["other"]) for o in lifted])
     trunc = np.array([bool(o.get("truncated")) for o in lifted])
     hs = height_sigmas([o["cls"] for o in lifted])
-    # the box's stereo depth is looked for only where the monocular cues allow the object
-    # to be: a nearer occluder (or the road) in a far object's box is not the object
-    mono = lift_ground(cam, boxes, sizes, trunc, height_sigma=hs)
-    gate = np.maximum(cfg.depth_gate * mono["near_sigma"], cfg.depth_gate_floor * mono["near_depth"])
-    z = np.array([near_face_depth(depth, b, cfg.box_samples, z_range=(zm - g, zm + g))
-                  for b, zm, g in zip(boxes, mono["near_depth"], gate)])
-    # disparity noise (matching at `scale` coarsens it) plus a floor for the object's own extent
-    sigma = np.hypot(stereo_depth_sigma(z, k.fx, calib.baseline, cfg.disparity_sigma / cfg.scale), 0.03 * z)
+    _, z, sigma = gated_box_depths(lifted, depth, calib, cfg, near_face_depth)
+    sigma = np.hypot(sigma, 0.03 * z)  # plus the object's own extent: which part is its near face
     res = lift_ground(cam, boxes, sizes, trunc, height_sigma=hs, extra_z=z, extra_sigma=sigma)
     out = {id(o): o for o in objects}
     for o, b, zi, ctr, size, conf in zip(lifted, boxes, z, res["center"], res["size"], res["confidence"]):

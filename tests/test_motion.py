@@ -6,9 +6,11 @@ import pytest
 
 from twin.geometry import Camera, Intrinsics
 from twin.kitti import FRAME_INTERVAL
+from twin.stages.depth import box_statistic_sigma
 from twin.stages.flow import BoxMotion
 from twin.stages.motion import (Fit, MotionClassifier, MotionConfig, decide, draw_motion, fit_velocity, label,
-                                scale_cov, speed_significance, unexplained_velocity, visible_face_depth)
+                                scale_cov, scale_estimate, speed_significance, unexplained_velocity,
+                                visible_face_depth)
 from twin.stages.track import measurement_cov
 
 from .conftest import data_path
@@ -17,10 +19,12 @@ from .golden import assert_golden
 ORIGIN = np.array([0.0, 0.0])
 
 
-def drive(clf, frames, ego_speed, world_xy, cls="car", noise=0.0, dt=0.1, seed=0, flow=None, scale=1.0, ego=None):
+def drive(clf, frames, ego_speed, world_xy, cls="car", noise=0.0, dt=0.1, seed=0, flow=None, scale=1.0, ego=None,
+          stereo=None):
     """Feed one track; ``world_xy(t)`` its world position, lifted ``scale`` times too far
     from the camera; ``ego(i)`` the frame's ego motion (default: ``ego_speed``, straight);
-    returns the labels per frame."""
+    ``stereo``: the relative noise of a stereo depth of the track in every frame (None:
+    no stereo); returns the labels per frame."""
     rng = np.random.default_rng(seed)
     out = []
     for i in range(frames):
@@ -29,7 +33,10 @@ def drive(clf, frames, ego_speed, world_xy, cls="car", noise=0.0, dt=0.1, seed=0
         p = (np.asarray(world_xy(t)) - [ego_speed * t, 0.0]) * scale  # ego frame, straight road
         z = p + rng.normal(0, noise * max(p[0], 1.0), 2) * [1.0, 0.1]
         fv = flow(t) if flow else None
-        tm = clf.update(1, cls, t, z, measurement_cov(z, ORIGIN, 0.05), fv)
+        ratio = None
+        if stereo is not None:  # ln(lifted / stereo depth): the scale plus the stereo depth's noise
+            ratio = (np.log(scale) + rng.normal(0, stereo), stereo**2)
+        tm = clf.update(1, cls, t, z, measurement_cov(z, ORIGIN, 0.05), fv, scale=ratio)
         out.append(label(tm))
     return out
 
@@ -208,3 +215,36 @@ def test_a_frame_without_ego_motion_keeps_the_history():
     clf2 = MotionClassifier(MotionConfig(ego_hold=0.0))
     drive(clf2, 8, 10.0, lambda t: (30.0, 3.0), noise=0.005, ego=ego)
     assert len(clf2.tracks[1].positions) == 2  # the world frame was lost at frame 5
+
+
+@pytest.mark.parametrize("scale", [0.92, 1.0, 1.08])
+def test_stereo_scale_tells_a_walker_along_the_road_from_a_person_at_rest(scale):
+    """With the ego at 10 m/s, a person walking along at 1.4 m/s lifted 8 % too far moves
+    like one at rest lifted 6 % too near: lifting alone cannot tell, stereo depths can."""
+    walk = lambda t: (25.0 + 1.4 * t, -4.0)  # noqa: E731
+    stand = lambda t: (25.0, -4.0)  # noqa: E731
+    if scale > 1.0:  # the ambiguous case: without stereo, the walker reads as at rest
+        assert drive(MotionClassifier(MotionConfig()), 30, 10.0, walk, "person", 0.01, scale=scale)[-1] == "stopped"
+    assert drive(MotionClassifier(MotionConfig()), 30, 10.0, walk, "person", 0.01, scale=scale,
+                 stereo=0.04)[-1] == "moving"
+    labels = drive(MotionClassifier(MotionConfig()), 30, 10.0, stand, "person", 0.01, scale=scale, stereo=0.04)
+    assert set(labels[5:]) == {"stopped"}
+
+
+def test_scale_estimate_shrinks_the_prior_and_drops_contradicting_stereo():
+    ratios = [(0.1 * i, 0.05, 0.03**2) for i in range(20)]
+    mean, sigma = scale_estimate(ratios, 0.075, 0.6, 0.03)
+    assert 0.03 < mean < 0.05 and sigma < 0.04  # pulled towards the measured 5 %, far surer than 7.5 %
+    assert scale_estimate([], 0.075, 0.6) is None
+    # stereo 40 % off a class that varies by 7.5 %: it saw something else (an occluder)
+    assert scale_estimate([(0.0, 0.4, 0.03**2)] * 20, 0.075, 0.6, 0.03) is None
+    # cars include vans, lifted up to 35 % too near: that is no contradiction
+    assert scale_estimate([(0.0, -0.25, 0.03**2)] * 20, 0.06, 0.6, 0.03, allowed=(-0.35, 0.1)) is not None
+    # correlated ratios: twenty of them are worth less than twenty independent ones
+    one = scale_estimate(ratios[:1], 1.0, 0.6)[1]
+    assert scale_estimate(ratios, 1.0, 0.6)[1] > one / np.sqrt(20)
+
+
+def test_box_statistic_sigma_falls_with_the_independent_blocks():
+    assert box_statistic_sigma(1.0, (0, 0, 4, 4), scale=1.0, block_size=5) == 1.0  # less than a block
+    assert box_statistic_sigma(1.0, (0, 0, 100, 100), scale=0.5, block_size=5) == pytest.approx(0.1)

@@ -4,8 +4,9 @@ ego speed and yaw rate).
 **motion**, two kinds of data:
 
 - ``--synth-seed S``: a ``twin synth`` sequence rendered on the fly with exact labels. Its
-  labelled boxes are replayed through lifting, tracking, flow and the motion stage (the
-  source's exact ego motion, or with ``--estimate-ego`` the ego stage's stereo estimate);
+  labelled boxes are replayed through lifting, stereo (``--no-stereo``: left images only),
+  tracking, flow and the motion stage (the source's exact ego motion, or with
+  ``--estimate-ego`` the ego stage's stereo estimate);
   ``state_accuracy`` is the fraction of labelled vehicles and people, per object per
   frame after the first second, whose state (moving / parked / stopped) is exactly the
   label's ("unknown" counts as wrong).
@@ -54,6 +55,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", choices=("small", "kitti"), default="small", help="synthetic image size (default: %(default)s)")
     p.add_argument("--estimate-ego", action="store_true", help="synthetic: withhold the exact ego motion, estimate it (ego stage)")
     p.add_argument("--no-flow", action="store_true", help="synthetic: classify from the tracks alone")
+    p.add_argument("--no-stereo", action="store_true", help="synthetic: the left images alone (no stereo stage)")
     p.add_argument("--boxes", choices=("gt",), default="gt", help="replay the labelled boxes (default)")
     p.add_argument("--sequences", help="KITTI: comma-separated sequence ids (default: all labelled)")
     p.add_argument("--max-range", type=float, default=40.0, help="KITTI: metres (default: %(default)s)")
@@ -116,6 +118,7 @@ def run_synthetic(args: argparse.Namespace) -> dict:
     from twin.stages.flow import Flow
     from twin.stages.lift import Lift
     from twin.stages.motion import Motion
+    from twin.stages.stereo import Stereo
     from twin.stages.track import Track
     from twin.synth import synthesize
 
@@ -134,6 +137,8 @@ def run_synthetic(args: argparse.Namespace) -> dict:
         stages = [Detect(DetectConfig(backend="files", boxes=str(boxes), min_height=0.0)), Lift(), Track(), Motion()]
         if not args.no_flow:
             stages.append(Flow())
+        if not args.no_stereo:
+            stages.append(Stereo())
         if args.estimate_ego:
             source.ego = None
             stages.append(Ego())
@@ -166,7 +171,7 @@ def run_synthetic(args: argparse.Namespace) -> dict:
     # objects tracked for at least the warm-up (a new object needs history)
     out = {
         "data": "synthetic", "seed": args.synth_seed, "frames": len(frames), "preset": args.preset,
-        "ego": "estimated" if args.estimate_ego else "source", "flow": not args.no_flow,
+        "ego": "estimated" if args.estimate_ego else "source", "flow": not args.no_flow, "stereo": not args.no_stereo,
         "state_accuracy": ok / n if n else None, "state_count": n,
         "moving_accuracy": binary_ok / n if n else None, "unknown": unknown,
         "state_accuracy_by_label": {k: round(v[1] / v[0], 4) for k, v in sorted(by_state.items())},
