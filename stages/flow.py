@@ -434,16 +434,17 @@ def fit_displacement(uv: np.ndarray, vec: np.ndarray, camera: Camera, motion: Eg
     D = np.zeros(2)
     w = np.ones(2 * n)
     sigma = 1.0
+    J = np.empty((n, 2, 2))
     for it in range(iters):
         Xp = X1p - B @ D
         iz = 1.0 / np.maximum(Xp[:, 2], 1e-6)
-        proj = Xp[:, :2] * iz[:, None] * f + c0
-        r = x0 - proj.reshape(-1)
+        xn = Xp[:, :2] * iz[:, None]  # normalised image coordinates
+        r = x0 - (xn * f + c0).reshape(-1)
         # d proj / d Xp chained with d Xp / d D = −B: rows u, v per sample
-        J = np.empty((n, 2, 2))
-        J[:, 0] = np.outer(-f[0] * iz, B[0]) + np.outer(f[0] * Xp[:, 0] * iz * iz, B[2])
-        J[:, 1] = np.outer(-f[1] * iz, B[1]) + np.outer(f[1] * Xp[:, 1] * iz * iz, B[2])
-        J = J.reshape(-1, 2)
+        fi = f * iz[:, None]
+        J[:, 0] = fi[:, :1] * (xn[:, :1] * B[2] - B[0])
+        J[:, 1] = fi[:, 1:] * (xn[:, 1:] * B[2] - B[1])
+        Jf = J.reshape(-1, 2)
         if it == 0:
             r2 = r.reshape(-1, 2)
             sigma = max(1.4826 * float(np.median(np.abs(r2 - np.median(r2, axis=0)))), sigma_min)
@@ -451,8 +452,8 @@ def fit_displacement(uv: np.ndarray, vec: np.ndarray, camera: Camera, motion: Eg
             sigma = max(1.4826 * float(np.median(np.abs(r))), sigma_min)
             u = np.minimum(np.abs(r) / (4.685 * sigma), 1.0)
             w = (1 - u * u) ** 2
-        Jw = J * w[:, None]
-        (a, b), (_, d) = Jw.T @ J
+        Jw = Jf * w[:, None]
+        (a, b), (_, d) = Jw.T @ Jf
         g0, g1 = Jw.T @ r
         det = a * d - b * b
         half, disc = (a + d) / 2, math.sqrt(max(((a - d) / 2) ** 2 + b * b, 0.0))
