@@ -58,19 +58,23 @@ VEHICLES = ("car", "truck", "bus")
 PART_PRONE = ("person", "bicycle", "motorcycle")
 
 
-def drop_vehicle_parts(det: Detections, share: float = 0.85) -> Detections:
+def drop_vehicle_parts(det: Detections, share: float = 0.85, slack: float = 0.05) -> Detections:
     """Without the person / bike detections that are parts of a vehicle: a box lying at
     least ``share`` inside a higher-scoring car, truck or bus box without reaching above
     its top. A detector sees people in tail lights and mirrors; a real person behind a
     vehicle is taller than it and shows above its roof, and one in front of it is nearer
-    and larger, so neither lies inside its box."""
+    and larger, so neither lies inside its box. The vehicle's box counts ``slack`` of its
+    size larger at the sides and the bottom: two detections of one object disagree by a
+    few pixels at their edges (a tail light's box sticks out of its car's by 1-3 px)."""
     b = det.boxes
     veh = np.array([c in VEHICLES for c in det.classes], bool)
     cand = np.array([c in PART_PRONE for c in det.classes], bool)
     if not (veh.any() and cand.any()):
         return det
     p, v = b[cand], b[veh]
-    inside = (box_intersection(p, v) / np.maximum(box_area(p), 1e-9)[:, None] >= share) & \
+    w, h = v[:, 2] - v[:, 0], v[:, 3] - v[:, 1]
+    grown = v + slack * np.column_stack((-w, np.zeros_like(h), w, h))
+    inside = (box_intersection(p, grown) / np.maximum(box_area(p), 1e-9)[:, None] >= share) & \
         (p[:, None, 1] >= v[None, :, 1]) & (det.scores[veh][None, :] > det.scores[cand][:, None])
     keep = np.ones(len(det), bool)
     keep[np.flatnonzero(cand)[inside.any(axis=1)]] = False

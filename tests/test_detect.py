@@ -121,6 +121,8 @@ def test_bundled_nanodet_finds_kitti_cars():
     ((150, 110, 260, 230), 0.4, False),  # a person in front of it, nearer and larger
     ((170, 130, 190, 180), 0.9, False),  # the part outscores the car: not decided here
     ((240, 130, 270, 180), 0.4, False),  # only half inside
+    ((238, 130, 254, 203), 0.4, True),  # a tail light at the car's corner, its box 3-4 px beyond the car's
+    ((238, 130, 270, 205), 0.4, False),  # beside the car: more than a few pixels out
 ])
 def test_drop_vehicle_parts(person, score, dropped):
     det = Detections(np.array([[100, 100, 250, 200], person], np.float64), np.array([0.8, score]), ["car", "person"])
