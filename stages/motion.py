@@ -75,9 +75,10 @@ import numpy as np
 from twin.geometry import Camera
 from twin.stage import Context, Stage, StageConfig
 
+from .depth import box_statistic_sigma, surface_depth
 from .flow import BoxMotion, EgoMotion, box_motion, flow_result
 from .lift import HEIGHT_SIGMA, height_sigmas
-from .stereo import stereo_result
+from .stereo import gated_box_depths, object_boxes, stereo_result
 from .track import box_intersection, measurement_cov
 
 VEHICLES = {"car", "truck", "bus", "motorcycle"}
@@ -557,9 +558,6 @@ class Motion(Stage):
         edge), whose pixels partly show that object. The stereo statistic is the nearest
         surface's middle (:func:`stages.depth.surface_depth`), not a near quantile, which
         disparity noise biases nearer."""
-        from .depth import box_statistic_sigma, surface_depth
-        from .stereo import gated_box_depths, object_boxes
-
         res = stereo_result(ctx)
         if res is None or not tracked:
             return {}
@@ -571,15 +569,14 @@ class Motion(Stage):
         if not use:
             return {}
         lifted = [raw.get(_key(tracked[i]["box"]), tracked[i]) for i in use]
-        z_mono, z_stereo, sigma = gated_box_depths(lifted, res.depth, ctx.calib, res.config, surface_depth)
-        # the lifted depth's own frame-to-frame noise adds to the stereo depth's
-        range_sigma = self.config.range_sigma
-        out = {}
         cfg = res.config
+        z_mono, z_stereo, sigma = gated_box_depths(lifted, res.depth, ctx.calib, cfg, surface_depth)
+        out = {}
         for i, zm, zs, sg in zip(use, z_mono, z_stereo, sigma):
             if np.isfinite(zs) and zs > 0 and np.isfinite(zm) and zm > 0:
                 sg = box_statistic_sigma(sg, boxes[i], cfg.scale, cfg.block_size)
-                out[i] = (math.log(zm / zs), (sg / zs) ** 2 + range_sigma**2)
+                # the lifted depth's own frame-to-frame noise adds to the stereo depth's
+                out[i] = (math.log(zm / zs), (sg / zs) ** 2 + self.config.range_sigma**2)
         return out
 
     def state_dict(self) -> dict:
