@@ -16,8 +16,10 @@ DATA_DIR is a KITTI odometry sequence (``image_2/``, ``image_3/``, ``calib.txt``
   ``--boxes`` synthetic road objects spread over the road ahead (the odometry layout has
   no labels; the work per box does not depend on what is in it).
 
-Prints median and best ms per pair for each part and the total, with the load average
-(on a busy machine the best is the better guide to an idle one). Not a test.
+Prints per part and for the total the median ms over all pair timings, the "uncontended"
+ms (median over the pairs of each pair's fastest repeat: as ``timeit`` advises, slower
+repeats of the same work measure other processes, and on this shared host they swing the
+plain median by up to 2x) and the best, with the load average. Not a test.
 """
 
 from __future__ import annotations
@@ -104,7 +106,10 @@ def main() -> None:
           f"{cfg.dis_preset} at scale {cfg.scale}, {args.boxes} boxes; load average "
           f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     for name, v in parts.items():
-        print(f"  {name:<9} median {statistics.median(v):7.2f} ms   best {min(v):7.2f} ms")
+        # timings run pair by pair inside each repeat: pair i of repeat r is v[r * (n - 1) + i]
+        fastest = [min(v[i::n - 1]) for i in range(n - 1)]
+        print(f"  {name:<9} median {statistics.median(v):7.2f} ms   uncontended {statistics.median(fastest):7.2f} ms"
+              f"   best {min(v):7.2f} ms")
 
 
 if __name__ == "__main__":
