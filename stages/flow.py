@@ -679,6 +679,8 @@ class Flow(Stage):
         super().__init__(config)
         c = self.config
         self.engine = FlowEngine(c.method, c.scale, c.dis_preset)
+        # scikit-learn takes about 0.8 s to import: here, not in the first frame's flow time
+        import sklearn.cluster  # noqa: F401
 
     def process(self, ctx: Context) -> dict:
         prev = ctx.previous

@@ -386,6 +386,9 @@ class NanoDet:
         opts.intra_op_num_threads = int(threads)
         opts.inter_op_num_threads = 1
         opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        # no busy-waiting workers after a run: they would take the cores from the stages
+        # that follow (flow and stereo ran 2-8x slower behind the detector)
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
         self.session = ort.InferenceSession(str(self.model_path), opts,
                                             providers=["CPUExecutionProvider"])
         inp = self.session.get_inputs()[0]

@@ -59,6 +59,7 @@ class YoloOnnx:
             raise FileNotFoundError(f"YOLO model not found: {path}")
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = threads
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")  # as NanoDet: no busy workers after a run
         try:
             self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
         except Exception as e:  # onnxruntime raises its own error types for bad files
