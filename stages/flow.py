@@ -38,6 +38,7 @@ stays in memory for later stages (:func:`flow_result`) and is drawn as the debug
 
 from __future__ import annotations
 
+import importlib
 import math
 from dataclasses import dataclass, field
 
@@ -680,7 +681,7 @@ class Flow(Stage):
         c = self.config
         self.engine = FlowEngine(c.method, c.scale, c.dis_preset)
         # scikit-learn takes about 0.8 s to import: here, not in the first frame's flow time
-        import sklearn.cluster  # noqa: F401
+        importlib.import_module("sklearn.cluster")
 
     def process(self, ctx: Context) -> dict:
         prev = ctx.previous
