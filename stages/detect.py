@@ -12,6 +12,7 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from twin.errors import InputError
@@ -19,7 +20,7 @@ from twin.kitti import KITTI_TO_TWIN, read_object_labels, read_tracking_labels
 from twin.stage import Context, Stage, StageConfig
 
 from .draw import draw_boxes
-from .track import box_area, box_intersection
+from .track import box_area, box_intersection, box_iou
 
 # COCO name -> twin class; every other COCO class becomes "other"
 COCO_TO_TWIN = {"person": "person", "bicycle": "bicycle", "car": "car", "motorcycle": "motorcycle",
@@ -40,6 +41,8 @@ class DetectConfig(StageConfig):
     full_frame: bool = False  # nanodet: one more squashed pass over the whole frame (large near objects)
     min_height: float = 8.0  # px; smaller boxes are noise at any range that matters
     drop_parts: bool = True  # drop people / bikes that are part of a vehicle's box (see drop_vehicle_parts)
+    confirm_people: bool = True  # nanodet: a second network (CenterNet) re-checks unsure people (confirm_people)
+    confirm_below: float = 0.6  # ... those scored under this
 
 
 @dataclass(frozen=True)
@@ -79,6 +82,48 @@ def drop_vehicle_parts(det: Detections, share: float = 0.85, slack: float = 0.05
     keep = np.ones(len(det), bool)
     keep[np.flatnonzero(cand)[inside.any(axis=1)]] = False
     return Detections(b[keep], det.scores[keep], [c for c, k in zip(det.classes, keep) if k])
+
+
+def crop_around(image: np.ndarray, box, context: float = 3.0, min_side: int = 96) -> tuple[np.ndarray, int, int]:
+    """A square crop ``context`` times the box's larger side (at least ``min_side`` px)
+    centred on it, grey beyond the image border, and its top-left corner in the image."""
+    x1, y1, x2, y2 = (float(v) for v in box)
+    side = int(max(context * max(x2 - x1, y2 - y1), min_side))
+    x0, y0 = int((x1 + x2 - side) / 2), int((y1 + y2 - side) / 2)
+    h, w = image.shape[:2]
+    a, b = max(x0, 0), max(y0, 0)
+    c, d = min(x0 + side, w), min(y0 + side, h)
+    crop = image[b:d, a:c]
+    crop = cv2.copyMakeBorder(crop, b - y0, y0 + side - d, a - x0, x0 + side - c, cv2.BORDER_CONSTANT,
+                              value=(114, 114, 114))
+    return crop, x0, y0
+
+
+def confirm_people(det: Detections, image: np.ndarray, second, below: float = 0.6, min_score: float = 0.2,
+                   min_iou: float = 0.3, max_checks: int = 8) -> Detections:
+    """Without the people that a second detector does not see. Each person box scored
+    under ``below`` is looked at again in a crop around it (:func:`crop_around`), where
+    the person fills about a third of the second network's input; it stays when
+    ``second(crop)`` (``boxes`` in crop pixels, ``scores``, class names) holds a person of
+    score ``min_score`` or more overlapping it by IoU ``min_iou``. At most ``max_checks``
+    boxes a frame are checked, the least confident first; the others stay.
+
+    Two networks built and trained apart rarely share a mistake: on the real frames
+    here NanoDet's unsure people that CenterNet did not confirm were all tail lights,
+    headrests, a fire hydrant, a tanker's flank and a crossing sign, and the people it
+    confirmed all real (scores 0.46-0.81 against none above 0.1)."""
+    unsure = [i for i in np.argsort(det.scores) if det.classes[i] == "person" and det.scores[i] < below]
+    drop = set()
+    for i in unsure[:max_checks]:
+        crop, x0, y0 = crop_around(image, det.boxes[i])
+        boxes, scores, classes = second(crop)
+        ok = (np.array([c == "person" for c in classes], bool) & (np.asarray(scores) >= min_score))
+        if not ok.any() or box_iou(det.boxes[i:i + 1], np.asarray(boxes)[ok] + [x0, y0, x0, y0]).max() < min_iou:
+            drop.add(int(i))
+    if not drop:
+        return det
+    keep = np.array([i not in drop for i in range(len(det))], bool)
+    return Detections(det.boxes[keep], det.scores[keep], [c for c, k in zip(det.classes, keep) if k])
 
 
 def to_scene(det: Detections, width: int, height: int, margin: float = 2.0) -> dict:
@@ -168,6 +213,7 @@ class Detect(Stage):
         c = self.config
         self._files = None
         self._net = None
+        self._second = None
         if c.backend == "files":
             if not c.boxes:
                 raise InputError("detect backend 'files' needs --set detect.boxes=PATH")
@@ -200,13 +246,29 @@ class Detect(Stage):
                 raise InputError(str(e)) from None
         return self._net
 
+    def _second_opinion(self, crop: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[str]]:
+        """CenterNet's detections in a crop (loaded on first use), twin class names."""
+        if self._second is None:
+            from .detectors.centernet import CenterNet
+
+            try:
+                self._second = CenterNet()
+            except (FileNotFoundError, ValueError) as e:
+                raise InputError(str(e)) from None
+        boxes, scores, ids = self._second.detect(crop)
+        return boxes, scores, [COCO_TO_TWIN.get(self._second.class_names[i], "other") for i in ids.tolist()]
+
     def detect(self, image: np.ndarray) -> Detections:
         c = self.config
         net = self._network()
         boxes, scores, ids = net.detect(image, score_threshold=c.score_threshold, iou=c.iou)
         classes = [COCO_TO_TWIN.get(net.class_names[i], "other") for i in ids.tolist()]
         det = Detections(boxes.astype(np.float64), scores.astype(np.float64), classes)
-        return drop_vehicle_parts(det) if c.drop_parts else det
+        if c.drop_parts:
+            det = drop_vehicle_parts(det)
+        if c.confirm_people and c.backend == "nanodet":
+            det = confirm_people(det, image, self._second_opinion, c.confirm_below)
+        return det
 
     def process(self, ctx: Context) -> dict:
         c = self.config

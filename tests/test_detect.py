@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from twin.errors import InputError
-from twin.stages.detect import BoxFiles, Detect, DetectConfig, Detections, drop_vehicle_parts, frame_key, to_scene
+from twin.stages.detect import (BoxFiles, Detect, DetectConfig, Detections, confirm_people, crop_around,
+                                drop_vehicle_parts, frame_key, to_scene)
 from twin.stages.detectors.yolo import decode, letterbox, parse_names
 
 from .conftest import data_path
@@ -134,3 +135,71 @@ def test_drop_vehicle_parts(person, score, dropped):
 def test_drop_vehicle_parts_without_vehicles_keeps_everything():
     det = Detections(np.array([[0, 0, 10, 30], [2, 2, 8, 20]], np.float64), np.array([0.5, 0.4]), ["person", "bicycle"])
     assert drop_vehicle_parts(det) is det
+
+
+class FakeSecond:
+    """A second detector that sees a person at fixed image boxes: it answers in the pixels
+    of each crop it is given, as the real one does (found by matching the crop's pixels)."""
+
+    def __init__(self, image, people):
+        self.image, self.people, self.calls = image, np.asarray(people, np.float64).reshape(-1, 4), 0
+
+    def __call__(self, crop):
+        self.calls += 1
+        # the crop's top-left in the image: where the crop's marker pixel sits
+        ys, xs = np.nonzero(np.all(crop == self.image[0, 0], axis=2))
+        x0, y0 = (-xs[0], -ys[0]) if len(xs) else (0, 0)
+        return self.people - [x0, y0, x0, y0], np.full(len(self.people), 0.7), ["person"] * len(self.people)
+
+
+def _scene():
+    img = np.full((200, 400, 3), 50, np.uint8)
+    img[0, 0] = (1, 2, 3)  # a marker that FakeSecond finds in every crop holding the corner
+    return img
+
+
+@pytest.mark.parametrize("people, box, score, kept, checked", [
+    ([[20, 10, 40, 60]], [21, 11, 41, 61], 0.4, True, 1),  # unsure and confirmed
+    ([], [21, 11, 41, 61], 0.4, False, 1),  # unsure, nobody there: a part or a prop
+    ([[100, 10, 120, 60]], [21, 11, 41, 61], 0.4, False, 1),  # a person elsewhere confirms nothing
+    ([], [21, 11, 41, 61], 0.8, True, 0),  # sure: not checked
+])
+def test_confirm_people(people, box, score, kept, checked):
+    img = _scene()
+    second = FakeSecond(img, people)
+    det = Detections(np.array([box, [200, 50, 300, 150]], np.float64), np.array([score, 0.5]), ["person", "car"])
+    out = confirm_people(det, img, second, below=0.6)
+    assert out.classes == (["person", "car"] if kept else ["car"])  # cars are never checked
+    assert second.calls == checked
+
+
+def test_crop_around_pads_beyond_the_border():
+    img = _scene()
+    crop, x0, y0 = crop_around(img, (0, 0, 20, 50), context=3.0, min_side=96)
+    assert crop.shape[:2] == (150, 150) and (x0, y0) == (-65, -50)
+    assert (crop[-y0, -x0] == (1, 2, 3)).all()  # the image's corner pixel where it belongs
+    assert (crop[0, 0] == 114).all()  # grey outside the image
+
+
+def test_second_network_drops_a_sign_taken_for_a_person_and_keeps_pedestrians():
+    """The bundled CenterNet on the KITTI 2015 pair's railway-crossing sign (NanoDet: a
+    person at 0.385) and on the two labelled KITTI object pedestrians."""
+    sign = cv2.imread(str(data_path("kitti2015-stereo", "training", "image_2", "000046_10.png")))
+    walker = cv2.imread(str(data_path("kitti-object", "training", "image_2", "000000.png")))
+    stage = Detect(DetectConfig())
+    det = Detections(np.array([[17.0, 160.2, 33.3, 205.5]]), np.array([0.385]), ["person"])
+    assert len(confirm_people(det, sign, stage._second_opinion)) == 0
+    det = Detections(np.array([[712.4, 143.0, 810.7, 307.9]]), np.array([0.4]), ["person"])
+    assert len(confirm_people(det, walker, stage._second_opinion)) == 1
+
+
+def test_centernet_checks_its_model(tmp_path):
+    from twin.stages.detectors.centernet import DEFAULT_MODEL, CenterNet
+
+    bad = tmp_path / DEFAULT_MODEL.name
+    bad.write_bytes(DEFAULT_MODEL.read_bytes()[:1000])
+    bad.with_suffix(".json").write_text(DEFAULT_MODEL.with_suffix(".json").read_text())
+    with pytest.raises(ValueError, match="sha256 mismatch"):
+        CenterNet(bad)
+    boxes, scores, ids = CenterNet().detect(np.full((300, 300, 3), 128, np.uint8))
+    assert boxes.shape == (len(scores), 4) and len(ids) == len(scores)

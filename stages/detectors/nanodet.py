@@ -317,6 +317,39 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+def open_checked(model_path: str | Path, threads: int = 2):
+    """An onnxruntime session of a bundled model, and its provenance: the JSON of the
+    same stem beside it must exist and hold the ``.onnx``'s sha256 (``onnx_sha256``).
+    Workers do not busy-wait after a run: they would take the cores from the stages that
+    follow (flow and stereo ran 2x slower behind the detector).
+
+    Raises:
+        FileNotFoundError: the model or its provenance JSON is missing.
+        ValueError: the model's sha256 differs from the provenance JSON.
+    """
+    import onnxruntime as ort
+
+    model_path = Path(model_path)
+    prov_path = model_path.with_suffix(".json")
+    if not model_path.is_file():
+        raise FileNotFoundError(f"model not found: {model_path}")
+    if not prov_path.is_file():
+        raise FileNotFoundError(f"model provenance file not found: {prov_path}")
+    provenance = json.loads(prov_path.read_text())
+    expected = provenance.get("onnx_sha256")
+    actual = _sha256(model_path)
+    if actual != expected:
+        raise ValueError(f"sha256 mismatch for {model_path.name}: got {actual}, "
+                         f"expected {expected} from {prov_path.name}")
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = int(threads)
+    opts.inter_op_num_threads = 1
+    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    session = ort.InferenceSession(str(model_path), opts, providers=["CPUExecutionProvider"])
+    return session, provenance
+
+
 class NanoDet:
     """NanoDet-m COCO-80 detector on onnxruntime, with tiling for wide frames.
 
@@ -364,33 +397,12 @@ class NanoDet:
         edge_margin: float = 4.0,
         class_groups: Sequence[Sequence[int]] = (VEHICLE_GROUP,),
     ) -> None:
-        import onnxruntime as ort
-
         self.model_path = Path(model_path)
-        prov_path = self.model_path.with_suffix(".json")
-        if not self.model_path.is_file():
-            raise FileNotFoundError(f"NanoDet model not found: {self.model_path}")
-        if not prov_path.is_file():
-            raise FileNotFoundError(f"NanoDet provenance file not found: {prov_path}")
-        self.provenance = json.loads(prov_path.read_text())
-        expected = self.provenance.get("onnx_sha256")
-        actual = _sha256(self.model_path)
-        if actual != expected:
-            raise ValueError(f"sha256 mismatch for {self.model_path.name}: got {actual}, "
-                             f"expected {expected} from {prov_path.name}")
+        self.session, self.provenance = open_checked(self.model_path, threads)
         self.class_names: tuple[str, ...] = tuple(self.provenance.get("classes", COCO80))
         if len(self.class_names) != NUM_CLASSES:
-            raise ValueError(f"{prov_path.name} lists {len(self.class_names)} classes, expected 80")
-
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = int(threads)
-        opts.inter_op_num_threads = 1
-        opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        # no busy-waiting workers after a run: they would take the cores from the stages
-        # that follow (flow and stereo ran 2-8x slower behind the detector)
-        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        self.session = ort.InferenceSession(str(self.model_path), opts,
-                                            providers=["CPUExecutionProvider"])
+            raise ValueError(f"{self.model_path.with_suffix('.json').name} lists {len(self.class_names)} "
+                             "classes, expected 80")
         inp = self.session.get_inputs()[0]
         self.input_name: str = inp.name
         self.size: int = int(inp.shape[2])
