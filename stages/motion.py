@@ -78,7 +78,7 @@ from twin.stage import Context, Stage, StageConfig
 from .depth import box_statistic_sigma, surface_depth
 from .flow import BoxMotion, EgoMotion, box_motion, flow_result
 from .lift import HEIGHT_SIGMA, height_sigmas
-from .stereo import gated_box_depths, object_boxes, stereo_result
+from .stereo import StereoResult, gated_box_depths, object_boxes, stereo_result
 from .track import box_intersection, measurement_cov
 
 VEHICLES = {"car", "truck", "bus", "motorcycle"}
@@ -510,8 +510,9 @@ class Motion(Stage):
         tracked = [o for o in objects if o.get("track_id") is not None and o.get("box") is not None]
         boxes = [[o["box"][k] for k in ("x1", "y1", "x2", "y2")] for o in tracked]
         corner_tracks = fr.box_tracks(boxes) if fr is not None and c.box_tracks and boxes else None
-        stereo_ran = stereo_result(ctx) is not None
-        scales = self.stereo_scales(ctx, tracked, raw) if c.use_stereo and stereo_ran else {}
+        stereo = stereo_result(ctx)
+        stereo_ran = stereo is not None
+        scales = self.stereo_scales(ctx, stereo, tracked, raw) if c.use_stereo and stereo_ran else {}
         for i, o in enumerate(tracked):
             tid = o["track_id"]
             r = raw.get(_key(o["box"]), o)
@@ -551,15 +552,15 @@ class Motion(Stage):
             ctx.debug("motion", lambda: draw_motion(ctx.frame.image, objects, self.last))
         return {"objects": objects}
 
-    def stereo_scales(self, ctx: Context, tracked: list[dict], raw: dict) -> dict[int, tuple[float, float]]:
+    def stereo_scales(self, ctx: Context, res: StereoResult, tracked: list[dict],
+                      raw: dict) -> dict[int, tuple[float, float]]:
         """Per index into ``tracked``: ``ln(lifted / stereo depth)`` of its box and the
-        variance of that log ratio, where the stereo stage ran this frame. Left out: boxes
+        variance of that log ratio, from the stereo stage's result ``res`` of this frame. Left out: boxes
         cut by the border and boxes that overlap a nearer object's box (lower bottom
         edge), whose pixels partly show that object. The stereo statistic is the nearest
         surface's middle (:func:`stages.depth.surface_depth`), not a near quantile, which
         disparity noise biases nearer."""
-        res = stereo_result(ctx)
-        if res is None or not tracked:
+        if not tracked:
             return {}
         boxes = object_boxes(tracked)
         inter = box_intersection(boxes, boxes)
