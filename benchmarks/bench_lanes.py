@@ -57,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
     ctxs = []
     for im, cam in zip(images, cams):
         f = _Frame(im, cam)
-        ctxs.append(Context(frame=f, previous=None, outputs={}, debug=lambda name, image: None))
+        ctxs.append(Context(frame=f))
 
     def timed(fn):
         wall, cpu = [], []

@@ -59,10 +59,12 @@ def main() -> None:
     args = ap.parse_args()
 
     from twin.sources import open_source, read_image
-    from twin.stages.lamps import (Brake, BrakeConfig, BrakeFilter, IndicatorConfig, LampHistory, brake_ratio,
-                                   classify_indicator, lamp_energy, lamp_regions)
-    from twin.stages.lights import LightsConfig, LightTracker, classify_crop
+    from twin.stages.brake import Brake, BrakeConfig, BrakeFilter, brake_ratio
+    from twin.stages.indicator import IndicatorConfig
+    from twin.stages.lamp_signals import LampHistory, classify_indicator, lamp_energy, lamp_regions
+    from twin.stages.traffic_lights import LightTracker, TrafficLightsConfig, classify_crop
     from twin.synth import synthesize
+    from twin.vocab import VEHICLES
 
     if args.crops:
         from twin.eval.lights import list_crops
@@ -72,7 +74,7 @@ def main() -> None:
     else:
         crops = drawn_crops()
         source = f"{len(crops)} drawn crops"
-    cfg = LightsConfig()
+    cfg = TrafficLightsConfig()
     results = {"traffic_light": best_ms(lambda c: classify_crop(c, cfg), crops, args.repeat)}
     readings = [classify_crop(c, cfg) for c in crops[:50]]
     boxes = [np.array([[100.0 + i, 50.0, 110.0 + i, 75.0]]) for i in range(len(readings))]
@@ -91,7 +93,7 @@ def main() -> None:
         frames = []
         for i in range(len(src)):
             truth = json.loads((folder / "truth" / f"{i:06d}.json").read_text())
-            vehicles = [o for o in truth["objects"] if o["cls"] in ("car", "truck", "bus")
+            vehicles = [o for o in truth["objects"] if o["cls"] in VEHICLES
                         and o["box"]["y2"] - o["box"]["y1"] >= 12]
             frames.append((src.frame(i).image, truth["timestamp"], vehicles))
     n_obj = sum(len(v) for _, _, v in frames)

@@ -34,12 +34,14 @@ import numpy as np
 
 
 def main() -> None:
+    from twin.flowfield import EgoMotion, grey
+    from twin.lifting import lift_ground, measurement_cov
     from twin.sources import open_source
+    from twin.stages.box_flow import box_motion, box_tracks
     from twin.stages.ego import DenseGuess, EgoConfig, flow_odometry, stereo_odometry
-    from twin.stages.flow import EgoMotion, FlowConfig, FlowEngine, analyse, box_motion, grey
-    from twin.stages.lift import SIZE_PRIORS, lift_ground
+    from twin.stages.flow import FlowConfig, FlowEngine, analyse
     from twin.stages.motion import MotionClassifier, MotionConfig, flow_velocity
-    from twin.stages.track import measurement_cov
+    from twin.vocab import SIZE_PRIORS
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("data_dir")
@@ -91,7 +93,7 @@ def main() -> None:
             speed, yaw_rate = (est.speed, est.yaw_rate) if est is not None else (0.0, 0.0)
             clf.advance(frames[i].timestamp, {"speed": speed, "yaw_rate": yaw_rate})
             motion = EgoMotion.from_ego(cam, dt, speed, yaw_rate)
-            tracks = fr.box_tracks(boxes)
+            tracks = box_tracks(fr.grey, fr.prev_grey, boxes, fr.flow, fr.scale)
             for j, b in enumerate(boxes):
                 ctr, size = lifted["center"][j], lifted["size"][j]
                 bm = box_motion(fr.flow, fr.scale, b, cam, fr.ego.mean, fr.F, motion, None, (ctr, size, 0.0),

@@ -62,7 +62,7 @@ def main() -> None:
             f = FrameInput(0, 0.0, cal, load_image=lambda: left, load_right=lambda: right)
             f.image, f.right  # decoded (here: given) before timing, as the runner's cache does
             t0, c0 = time.perf_counter(), time.process_time()
-            stage.process(Context(f, None, {}, lambda name, img: None))
+            stage.process(Context(f))
             whole.append((time.perf_counter() - t0) * 1e3)
             cpu.append((time.process_time() - c0) * 1e3)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")

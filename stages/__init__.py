@@ -1,28 +1,27 @@
 """Pipeline stages. Each module holds one stage: a dataclass config and a small class
-over pure functions (see :mod:`twin.stage`). ``STAGES`` lists those available by name,
-in a sensible default order (the runner sorts by declared requirements anyway)."""
+over pure functions (see :mod:`twin.stage`); the other modules here (``box_depth``,
+``box_flow``, ``draw``, ``lamp_signals``, ``lanes_geometry``, ``detectors``) are their
+helpers and hold no stage. ``STAGES`` lists the stages by name, in a sensible default order (the runner
+sorts them by what they declare anyway)."""
 
 from __future__ import annotations
 
+from twin.plan import check_declarations
 from twin.stage import Stage
 
+from .brake import Brake
 from .detect import Detect
 from .ego import Ego
 from .flow import Flow
-from .lamps import Brake, Indicator
+from .indicator import Indicator
 from .lanes import Lanes
 from .lift import Lift
-from .lights import Lights
 from .motion import Motion
 from .stereo import Stereo
 from .track import Track
+from .traffic_lights import TrafficLights
 
-STAGES: dict[str, type[Stage]] = {s.name: s for s in (Detect, Lift, Track)}
-STAGES[Stereo.name] = Stereo
-STAGES["lanes"] = Lanes
-STAGES[Lights.name] = Lights
-STAGES[Brake.name] = Brake
-STAGES[Indicator.name] = Indicator
-STAGES[Flow.name] = Flow
-STAGES[Ego.name] = Ego
-STAGES[Motion.name] = Motion
+STAGES: dict[str, type[Stage]] = {s.name: s for s in (Detect, Lift, Track, Stereo, Lanes, TrafficLights, Brake,
+                                                        Indicator, Flow, Ego, Motion)}
+for _stage in STAGES.values():
+    check_declarations(_stage)

@@ -17,14 +17,11 @@ import numpy as np
 
 from twin.errors import InputError
 from twin.kitti import KITTI_TO_TWIN, read_object_labels, read_tracking_labels
+from twin.objects import Objects, box_containment, box_dict, box_iou
 from twin.stage import Context, Stage, StageConfig
+from twin.vocab import COCO_TO_TWIN, PART_PRONE, VEHICLES
 
 from .draw import draw_boxes
-from .track import box_area, box_intersection, box_iou
-
-# COCO name -> twin class; every other COCO class becomes "other"
-COCO_TO_TWIN = {"person": "person", "bicycle": "bicycle", "car": "car", "motorcycle": "motorcycle",
-                "bus": "bus", "truck": "truck", "traffic light": "traffic_light", "stop sign": "stop_sign"}
 
 
 @dataclass
@@ -45,23 +42,7 @@ class DetectConfig(StageConfig):
     confirm_below: float = 0.6  # ... those scored under this
 
 
-@dataclass(frozen=True)
-class Detections:
-    """Columnar detections of one frame: ``boxes (N, 4)`` xyxy px, ``scores (N,)``, ``classes``."""
-
-    boxes: np.ndarray
-    scores: np.ndarray
-    classes: list[str]
-
-    def __len__(self) -> int:
-        return len(self.classes)
-
-
-VEHICLES = ("car", "truck", "bus")
-PART_PRONE = ("person", "bicycle", "motorcycle")
-
-
-def drop_vehicle_parts(det: Detections, share: float = 0.85, slack: float = 0.05) -> Detections:
+def drop_vehicle_parts(det: Objects, share: float = 0.85, slack: float = 0.05) -> Objects:
     """Without the person / bike detections that are parts of a vehicle: a box lying at
     least ``share`` inside a higher-scoring car, truck or bus box without reaching above
     its top. A detector sees people in tail lights and mirrors; a real person behind a
@@ -69,19 +50,18 @@ def drop_vehicle_parts(det: Detections, share: float = 0.85, slack: float = 0.05
     and larger, so neither lies inside its box. The vehicle's box counts ``slack`` of its
     size larger at the sides and the bottom: two detections of one object disagree by a
     few pixels at their edges (a tail light's box sticks out of its car's by 1-3 px)."""
-    b = det.boxes
-    veh = np.array([c in VEHICLES for c in det.classes], bool)
-    cand = np.array([c in PART_PRONE for c in det.classes], bool)
+    b = det.xyxy
+    veh, cand = det.of_class(VEHICLES), det.of_class(PART_PRONE)
     if not (veh.any() and cand.any()):
         return det
     p, v = b[cand], b[veh]
     w, h = v[:, 2] - v[:, 0], v[:, 3] - v[:, 1]
     grown = v + slack * np.column_stack((-w, np.zeros_like(h), w, h))
-    inside = (box_intersection(p, grown) / np.maximum(box_area(p), 1e-9)[:, None] >= share) & \
-        (p[:, None, 1] >= v[None, :, 1]) & (det.scores[veh][None, :] > det.scores[cand][:, None])
+    inside = (box_containment(p, grown) >= share) & \
+        (p[:, None, 1] >= v[None, :, 1]) & (det.score[veh][None, :] > det.score[cand][:, None])
     keep = np.ones(len(det), bool)
     keep[np.flatnonzero(cand)[inside.any(axis=1)]] = False
-    return Detections(b[keep], det.scores[keep], [c for c, k in zip(det.classes, keep) if k])
+    return det[keep]
 
 
 def crop_around(image: np.ndarray, box, context: float = 3.0, min_side: int = 96) -> tuple[np.ndarray, int, int]:
@@ -99,8 +79,8 @@ def crop_around(image: np.ndarray, box, context: float = 3.0, min_side: int = 96
     return crop, x0, y0
 
 
-def confirm_people(det: Detections, image: np.ndarray, second, below: float = 0.6, min_score: float = 0.2,
-                   min_iou: float = 0.3, max_checks: int = 8) -> Detections:
+def confirm_people(det: Objects, image: np.ndarray, second, below: float = 0.6, min_score: float = 0.2,
+                   min_iou: float = 0.3, max_checks: int = 8) -> Objects:
     """Without the people that a second detector does not see. Each person box scored
     under ``below`` is looked at again in a crop around it (:func:`crop_around`), where
     the person fills about a third of the second network's input; it stays when
@@ -112,33 +92,33 @@ def confirm_people(det: Detections, image: np.ndarray, second, below: float = 0.
     here NanoDet's unsure people that CenterNet did not confirm were all tail lights,
     headrests, a fire hydrant, a tanker's flank and a crossing sign, and the people it
     confirmed all real (scores 0.46-0.81 against none above 0.1)."""
-    unsure = [i for i in np.argsort(det.scores) if det.classes[i] == "person" and det.scores[i] < below]
+    unsure = [i for i in np.argsort(det.score) if det.cls[i] == "person" and det.score[i] < below]
     drop = set()
     for i in unsure[:max_checks]:
-        crop, x0, y0 = crop_around(image, det.boxes[i])
+        crop, x0, y0 = crop_around(image, det.xyxy[i])
         boxes, scores, classes = second(crop)
         ok = (np.array([c == "person" for c in classes], bool) & (np.asarray(scores) >= min_score))
-        if not ok.any() or box_iou(det.boxes[i:i + 1], np.asarray(boxes)[ok] + [x0, y0, x0, y0]).max() < min_iou:
+        if not ok.any() or box_iou(det.xyxy[i:i + 1], np.asarray(boxes)[ok] + [x0, y0, x0, y0]).max() < min_iou:
             drop.add(int(i))
     if not drop:
         return det
-    keep = np.array([i not in drop for i in range(len(det))], bool)
-    return Detections(det.boxes[keep], det.scores[keep], [c for c, k in zip(det.classes, keep) if k])
+    return det[np.array([i not in drop for i in range(len(det))], bool)]
 
 
-def to_scene(det: Detections, width: int, height: int, margin: float = 2.0) -> dict:
-    """Scene fragment of detections; boxes touching the image border are ``truncated``."""
+def to_scene(det: Objects, width: int, height: int, margin: float = 2.0) -> dict:
+    """Scene fragment of detections: the rows of ``objects`` (boxes touching the image
+    border are ``truncated``), ``traffic_lights`` and ``signs``, each keyed by its index."""
     objects, lights, signs = [], [], []
-    for (x1, y1, x2, y2), s, c in zip(det.boxes.tolist(), det.scores.tolist(), det.classes):
-        box = {"x1": round(x1, 2), "y1": round(y1, 2), "x2": round(x2, 2), "y2": round(y2, 2)}
+    for (x1, y1, x2, y2), s, c in zip(det.xyxy.tolist(), det.score.tolist(), det.cls.tolist()):
+        box = box_dict((x1, y1, x2, y2))
         score = round(min(max(s, 0.0), 1.0), 4)
         if c == "traffic_light":
-            lights.append({"score": score, "box": box})
+            lights.append({"key": len(lights), "score": score, "box": box})
         elif c == "stop_sign":
-            signs.append({"kind": "stop", "score": score, "box": box, "text": "STOP"})
+            signs.append({"key": len(signs), "kind": "stop", "score": score, "box": box, "text": "STOP"})
         else:
             trunc = x1 <= margin or y1 <= margin or x2 >= width - 1 - margin or y2 >= height - 1 - margin
-            objects.append({"cls": c, "score": score, "box": box, "truncated": bool(trunc)})
+            objects.append({"key": len(objects), "cls": c, "score": score, "box": box, "truncated": bool(trunc)})
     return {"objects": objects, "traffic_lights": lights, "signs": signs}
 
 
@@ -157,7 +137,7 @@ class BoxFiles:
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
-        self._by_frame: dict[int, Detections] | None = None
+        self._by_frame: dict[int, Objects] | None = None
         if self.path.is_dir():
             self.kind = "kitti-object"
         elif self.path.suffix == ".jsonl" and self.path.is_file():
@@ -168,12 +148,12 @@ class BoxFiles:
             raise InputError(f"boxes file or folder not found or unknown format: {self.path}")
 
     @staticmethod
-    def _from_labels(labels) -> Detections:
+    def _from_labels(labels) -> Objects:
         keep = [lb for lb in labels if lb.kind in KITTI_TO_TWIN]
         boxes = np.array([lb.box for lb in keep], np.float64).reshape(-1, 4)
-        return Detections(boxes, np.ones(len(keep)), [KITTI_TO_TWIN[lb.kind] for lb in keep])
+        return Objects.create(boxes, np.ones(len(keep)), [KITTI_TO_TWIN[lb.kind] for lb in keep])
 
-    def _load_all(self) -> dict[int, Detections]:
+    def _load_all(self) -> dict[int, Objects]:
         if self.kind == "kitti-tracking":
             return {f: self._from_labels(lbs) for f, lbs in read_tracking_labels(self.path).items()}
         rows: dict[int, list] = {}
@@ -186,20 +166,16 @@ class BoxFiles:
                     (list(map(float, d["box"])), float(d.get("score", 1.0)), str(d["cls"])))
             except (ValueError, KeyError, TypeError):
                 raise InputError(f"{self.path}:{n + 1}: expected {{frame, cls, score, box}}") from None
-        return {f: Detections(np.array([r[0] for r in v]).reshape(-1, 4), np.array([r[1] for r in v]),
-                              [r[2] for r in v]) for f, v in rows.items()}
+        return {f: Objects.create(np.array([r[0] for r in v]).reshape(-1, 4), [r[1] for r in v], [r[2] for r in v])
+                for f, v in rows.items()}
 
-    def get(self, key: int) -> Detections:
+    def get(self, key: int) -> Objects:
         if self.kind == "kitti-object":
             f = self.path / f"{key:06d}.txt"
-            return self._from_labels(read_object_labels(f, key)) if f.is_file() else empty()
+            return self._from_labels(read_object_labels(f, key)) if f.is_file() else Objects.empty()
         if self._by_frame is None:
             self._by_frame = self._load_all()
-        return self._by_frame.get(key, empty())
-
-
-def empty() -> Detections:
-    return Detections(np.zeros((0, 4)), np.zeros(0), [])
+        return self._by_frame.get(key, Objects.empty())
 
 
 class Detect(Stage):
@@ -207,6 +183,9 @@ class Detect(Stage):
 
     name = "detect"
     Config = DetectConfig
+    provides = ("objects", "objects.cls", "objects.score", "objects.box", "objects.truncated",
+                "traffic_lights", "traffic_lights.score", "traffic_lights.box",
+                "signs", "signs.kind", "signs.score", "signs.box", "signs.text")
 
     def __init__(self, config: DetectConfig | None = None) -> None:
         super().__init__(config)
@@ -258,12 +237,11 @@ class Detect(Stage):
         boxes, scores, ids = self._second.detect(crop)
         return boxes, scores, [COCO_TO_TWIN.get(self._second.class_names[i], "other") for i in ids.tolist()]
 
-    def detect(self, image: np.ndarray) -> Detections:
+    def detect(self, image: np.ndarray) -> Objects:
         c = self.config
         net = self._network()
         boxes, scores, ids = net.detect(image, score_threshold=c.score_threshold, iou=c.iou)
-        classes = [COCO_TO_TWIN.get(net.class_names[i], "other") for i in ids.tolist()]
-        det = Detections(boxes.astype(np.float64), scores.astype(np.float64), classes)
+        det = Objects.create(boxes, scores, [COCO_TO_TWIN.get(net.class_names[i], "other") for i in ids.tolist()])
         if c.drop_parts:
             det = drop_vehicle_parts(det)
         if c.confirm_people and c.backend == "nanodet":
@@ -277,9 +255,8 @@ class Detect(Stage):
             det = self._files.get(frame_key(ctx.frame.image_path, ctx.frame.index))
         else:
             det = self.detect(ctx.frame.image)
-        h = det.boxes[:, 3] - det.boxes[:, 1]
-        keep = (h >= c.min_height) & np.array([c.keep_other or x != "other" for x in det.classes], bool)
-        det = Detections(det.boxes[keep], det.scores[keep], [x for x, m in zip(det.classes, keep) if m])
+        h = det.xyxy[:, 3] - det.xyxy[:, 1]
+        det = det[(h >= c.min_height) & (c.keep_other | (det.cls != "other"))]
         scene = to_scene(det, k.width, k.height)
         if ctx.frame.load_image is not None:
             everything = scene["objects"] + [dict(x, cls="traffic_light") for x in scene["traffic_lights"]] + \

@@ -1,7 +1,8 @@
 """Debug drawings shared by the object stages: labelled boxes and a bird's-eye view.
 
-Convention: images BGR uint8; the bird's-eye view uses :class:`twin.geometry.BevGrid`
-(far edge at the top, ego at the bottom centre, left of the ego on the left).
+Convention: images BGR uint8, class colours from :mod:`twin.palette`; the bird's-eye view
+uses :class:`twin.geometry.BevGrid` (far edge at the top, ego at the bottom centre, left of
+the ego on the left).
 """
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ import cv2
 import numpy as np
 
 from twin.geometry import BevGrid
-from twin.palette import class_color
+from twin.palette import class_color, to_bgr
 
 FONT = cv2.FONT_HERSHEY_SIMPLEX
 
@@ -27,7 +28,7 @@ def draw_boxes(image: np.ndarray, objects: list[dict], label, bottom_points: boo
         if not o.get("box"):
             continue
         x1, y1, x2, y2 = box_xyxy(o)
-        color = class_color(o.get("cls", "unknown"))
+        color = to_bgr(class_color(o.get("cls", "unknown")))
         cv2.rectangle(out, (x1, y1), (x2, y2), color, 2)
         cv2.putText(out, label(o), (x1, max(y1 - 4, 10)), FONT, 0.4, color, 1, cv2.LINE_AA)
         if bottom_points:
@@ -59,7 +60,7 @@ def bev_view(objects: list[dict], grid: BevGrid = BevGrid(0.0, 60.0, -15.0, 15.0
                             for dx, dy in ((length / 2, width / 2), (length / 2, -width / 2),
                                            (-length / 2, -width / 2), (-length / 2, width / 2))])
         pts = grid.to_bev(corners).round().astype(np.int32)
-        color = class_color(o.get("cls", "unknown"))
+        color = to_bgr(class_color(o.get("cls", "unknown")))
         cv2.fillConvexPoly(img, pts, color, cv2.LINE_AA)
         v = o.get("velocity")
         if v is not None:

@@ -17,7 +17,7 @@ The camera motion becomes the ego's: ``speed`` is the signed distance travelled 
 second (forward positive), ``yaw_rate`` the turn about ego z per second (left positive).
 The stage writes the scene key ``ego`` (``source`` "stereo" or "flow") only when the
 source gives none (set ``force`` to estimate it anyway); tracking runs after it
-(``Track.after``) so tracks are carried with this ego motion.
+(track uses ``ego``) so tracks are carried with this ego motion.
 
 Convention: see :mod:`twin.geometry`; camera motion ``X_prev = R·X_cur + t``
 (:class:`stages.flow.EgoMotion`).
@@ -36,7 +36,7 @@ from twin.errors import InputError
 from twin.geometry import Camera
 from twin.stage import Context, Stage, StageConfig
 
-from .flow import EgoMotion, flow_result, grey, object_boxes, sample_flow
+from twin.flowfield import EgoMotion, grey, grid_points, sample_flow
 
 LK = dict(winSize=(21, 21), maxLevel=4, criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
 
@@ -273,7 +273,6 @@ def road_points(camera: Camera, stride: int = 12, margin: float = 12.0, max_rang
                 boxes: np.ndarray | None = None) -> np.ndarray:
     """Grid pixels that see the road ahead (below the horizon, within ``max_range``, in
     a band ±8 m either side, outside object boxes)."""
-    from .flow import grid_points
 
     k = camera.intrinsics
     uv = grid_points(k.width, k.height, stride, boxes)
@@ -315,7 +314,8 @@ class Ego(Stage):
     name = "ego"
     Config = EgoConfig
     needs_previous = True
-    after = ("detect", "flow")  # object boxes are left out; the flow stage's flow is used when it ran
+    uses = ("objects.box", "flow")  # object boxes are left out; the flow stage's flow is used when it ran
+    provides = ("ego",)
 
     def __init__(self, config: EgoConfig | None = None) -> None:
         super().__init__(config)
@@ -331,15 +331,16 @@ class Ego(Stage):
         dt = f.timestamp - p.timestamp
         if not dt > 0:
             return None
-        boxes = object_boxes(ctx.get("objects", []))
+        objects = ctx.objects
+        boxes = objects.xyxy[objects.has("box")]
         method = c.method
         if method == "auto":
             method = "stereo" if (f.calib.baseline and f.load_right is not None) else "flow"
         if method == "stereo":
             if f.right is None:
                 raise InputError("ego method 'stereo' needs a stereo source (left and right images)")
-            return stereo_odometry(f.image, f.right, p.image, f.calib, dt, c, boxes, flow_result(ctx), self.guess)
-        return flow_odometry(p.image, f.image, f.calib.camera, dt, c, flow_result(ctx), boxes)
+            return stereo_odometry(f.image, f.right, p.image, f.calib, dt, c, boxes, ctx.product("flow"), self.guess)
+        return flow_odometry(p.image, f.image, f.calib.camera, dt, c, ctx.product("flow"), boxes)
 
     def process(self, ctx: Context) -> dict:
         given = ctx.frame.ego or {}

@@ -139,6 +139,7 @@ class Lanes(Stage):
     """Lane lines on the ground: HLS + ridge mask (or an ONNX model), bird's-eye polynomial fits, colour, style, ego sides."""
 
     name = "lanes"
+    provides = ("lanes",)
     Config = LaneConfig
     stateful = True
 

@@ -11,7 +11,7 @@ Evidence, per track, over a sliding window of ``window`` seconds:
   and one side are not the object's, so their positions slide as the object leaves the
   image.
 - **the residual flow** (when the flow stage ran and the object has a depth): the flow
-  at the corners in the box (:func:`stages.flow.box_tracks`; dense flow where there are
+  at the corners in the box (:func:`stages.box_flow.box_tracks`; dense flow where there are
   too few) against the static-world prediction, as a metric world displacement over the
   frame pair (:func:`stages.flow.box_motion`), i.e. a direct velocity measurement with its
   covariance. It is what decides early (a new track has no history yet) and near (where
@@ -72,17 +72,17 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from twin.flowfield import EgoMotion
 from twin.geometry import Camera
+from twin.lifting import height_sigmas, measurement_cov
+from twin.objects import Objects, box_intersection, boxes_of, rows
+from twin.products import StereoResult
 from twin.stage import Context, Stage, StageConfig
+from twin.vocab import HEIGHT_SIGMA, MOTOR_VEHICLES, SLOW_ROAD_USERS
 
-from .depth import box_statistic_sigma, surface_depth
-from .flow import BoxMotion, EgoMotion, box_motion, flow_result
-from .lift import HEIGHT_SIGMA, height_sigmas
-from .stereo import StereoResult, gated_box_depths, object_boxes, stereo_result
-from .track import box_intersection, measurement_cov
+from .box_depth import box_statistic_sigma, gated_box_depths, surface_depth
+from .box_flow import BoxMotion, box_motion, box_tracks
 
-VEHICLES = {"car", "truck", "bus", "motorcycle"}
-SLOW = {"person", "bicycle"}  # at rest they are "stopped", never "parked"
 
 
 @dataclass
@@ -293,7 +293,7 @@ def label(tm: TrackMotion) -> str:
         return "unknown"
     if tm.state == "moving":
         return "moving"
-    if tm.was_moving or tm.cls in SLOW:
+    if tm.was_moving or tm.cls in SLOW_ROAD_USERS:
         return "stopped"
     return "parked"
 
@@ -315,20 +315,6 @@ def visible_face_depth(camera: Camera, center: list, size: list | None, yaw: flo
     ray = d / max(float(np.linalg.norm(d)), 1e-6)
     fwd = camera.R.T @ np.array([ray[0], ray[1], 0.0])  # ray direction in camera axes (level)
     return max(z_c - to_side * float(fwd[2]), 0.5 * z_c)
-
-
-def _key(box: dict) -> tuple:
-    return tuple(round(float(box[k]), 3) for k in ("x1", "y1", "x2", "y2"))
-
-
-def pre_track_objects(ctx: Context) -> list[dict]:
-    """The raw (unfiltered) lifted positions of this frame: the lift stage's objects.
-
-    The classifier's noise model is that of ground-plane lifting; stereo-refined positions
-    (the stereo stage's fragment) made parked cars look moving on synthetic sequences
-    (state accuracy 0.62 against 0.73): stereo enters as a measurement of the lifted
-    ranges' scale instead (:meth:`Motion.stereo_scales`)."""
-    return ctx.outputs.get("lift", {}).get("objects", [])
 
 
 class MotionClassifier:
@@ -377,13 +363,13 @@ class MotionClassifier:
     def scale_sigma(self, cls: str) -> float:
         """Relative range scale error of lifting for a class: ``scale_sigma`` (cars,
         people, bikes), more for classes whose real heights spread more around their prior
-        (:data:`stages.lift.HEIGHT_SIGMA`: trucks run from pickups to box trucks)."""
+        (:data:`twin.vocab.HEIGHT_SIGMA`: trucks run from pickups to box trucks)."""
         h = float(height_sigmas([cls])[0])
         return self.cfg.scale_sigma * max(h / HEIGHT_SIGMA["car"], 1.0)
 
     def thresholds(self, cls: str) -> tuple[float, float]:
         c = self.cfg
-        return (c.slow_on, c.slow_off) if cls in SLOW else (c.vehicle_on, c.vehicle_off)
+        return (c.slow_on, c.slow_off) if cls in SLOW_ROAD_USERS else (c.vehicle_on, c.vehicle_off)
 
     def update(self, track_id: int, cls: str, t: float, xy: np.ndarray | None, cov: np.ndarray | None,
                flow_v: tuple[np.ndarray, np.ndarray] | None = None, direction: float | None = None,
@@ -402,7 +388,7 @@ class MotionClassifier:
         tm.cls, tm.last_seen = cls, t
         if direction is not None:
             tm.direction = direction
-        horizon = t - (c.slow_window if cls in SLOW else c.window) + 1e-6
+        horizon = t - (c.slow_window if cls in SLOW_ROAD_USERS else c.window) + 1e-6
         tm.positions = [p for p in tm.positions if p[0] > horizon]
         tm.flows = [f for f in tm.flows if f[0] > horizon]
         if xy is not None and self.world_ok:
@@ -484,9 +470,11 @@ class Motion(Stage):
 
     name = "motion"
     Config = MotionConfig
-    requires = ("track",)
-    after = ("flow", "ego", "stereo")
+    consumes = ("objects.track_id", "objects.box", "lifted")
+    uses = ("objects.center", "objects.size", "objects.yaw", "objects.truncated", "flow", "disparity", "ego")
+    refines = ("objects.motion", "objects.yaw")
     stateful = True
+    state_types = (TrackMotion, Fit)
 
     def __init__(self, config: MotionConfig | None = None) -> None:
         super().__init__(config)
@@ -499,23 +487,28 @@ class Motion(Stage):
         ego = ctx.get("ego") or ctx.frame.ego
         t = ctx.frame.timestamp
         dt = self.classifier.advance(t, ego)
-        objects = [dict(o) for o in ctx.get("objects", [])]
-        raw = {_key(o["box"]): o for o in pre_track_objects(ctx) if o.get("box") and o.get("center")}
-        fr = flow_result(ctx) if c.use_flow else None
+        # the raw lifted positions: the classifier's noise model is that of ground-plane
+        # lifting; stereo-refined positions made parked cars look moving on synthetic
+        # sequences (state accuracy 0.62 against 0.73): stereo enters as a measurement of
+        # the lifted ranges' scale instead (:meth:`stereo_scales`)
+        raw = {r["key"]: r for r in ctx.product("lifted", required=True).to_rows() if r.get("box") and r.get("center")}
+        fr = ctx.product("flow") if c.use_flow else None
         motion = None
         if fr is not None and ego and ego.get("speed") is not None and ego.get("yaw_rate") is not None and dt > 0:
             motion = EgoMotion.from_ego(cam, dt, ego["speed"], ego["yaw_rate"])
         origin = cam.t[:2]
         self.last = {}
-        tracked = [o for o in objects if o.get("track_id") is not None and o.get("box") is not None]
-        boxes = [[o["box"][k] for k in ("x1", "y1", "x2", "y2")] for o in tracked]
-        corner_tracks = fr.box_tracks(boxes) if fr is not None and c.box_tracks and boxes else None
-        stereo = stereo_result(ctx)
+        tracked = [dict(o) for o in ctx.get("objects", []) if o.get("track_id") is not None and o.get("box") is not None]
+        boxes = boxes_of(tracked).tolist()
+        corner_tracks = None
+        if fr is not None and c.box_tracks and boxes and fr.grey is not None and fr.prev_grey is not None:
+            corner_tracks = box_tracks(fr.grey, fr.prev_grey, boxes, fr.flow, fr.scale)
+        stereo = ctx.product("disparity")
         stereo_ran = stereo is not None
         scales = self.stereo_scales(ctx, stereo, tracked, raw) if c.use_stereo and stereo_ran else {}
         for i, o in enumerate(tracked):
             tid = o["track_id"]
-            r = raw.get(_key(o["box"]), o)
+            r = raw.get(o["key"], o)
             xy = cov = None
             if r.get("center") is not None and not r.get("truncated"):
                 xy = np.asarray(r["center"][:2], np.float64)
@@ -545,37 +538,36 @@ class Motion(Stage):
             tm = self.classifier.update(tid, o["cls"], t, xy, cov, flow_v, direction, scales.get(i))
             o["motion"] = label(tm)
             h = self.classifier.heading(tm)
-            if h is not None and o["cls"] in VEHICLES | SLOW:
-                o["yaw"] = round(h, 4)
+            o["yaw"] = round(h, 4) if h is not None and o["cls"] in MOTOR_VEHICLES | SLOW_ROAD_USERS else None
         self.classifier.prune(t)
         if ctx.frame.load_image is not None:
-            ctx.debug("motion", lambda: draw_motion(ctx.frame.image, objects, self.last))
-        return {"objects": objects}
+            ctx.debug("motion", lambda: draw_motion(ctx.frame.image, tracked, self.last))
+        return {"objects": rows([o["key"] for o in tracked], motion=[o["motion"] for o in tracked],
+                                yaw=[o["yaw"] for o in tracked])}
 
     def stereo_scales(self, ctx: Context, res: StereoResult, tracked: list[dict],
                       raw: dict) -> dict[int, tuple[float, float]]:
         """Per index into ``tracked``: ``ln(lifted / stereo depth)`` of its box and the
-        variance of that log ratio, from the stereo stage's result ``res`` of this frame. Left out: boxes
+        variance of that log ratio, from the stereo product ``res`` of this frame. Left out: boxes
         cut by the border and boxes that overlap a nearer object's box (lower bottom
         edge), whose pixels partly show that object. The stereo statistic is the nearest
-        surface's middle (:func:`stages.depth.surface_depth`), not a near quantile, which
+        surface's middle (:func:`stages.box_depth.surface_depth`), not a near quantile, which
         disparity noise biases nearer."""
         if not tracked:
             return {}
-        boxes = object_boxes(tracked)
+        boxes = boxes_of(tracked)
         inter = box_intersection(boxes, boxes)
         np.fill_diagonal(inter, 0.0)
         overlapped = ((inter > 0) & (boxes[None, :, 3] > boxes[:, None, 3])).any(axis=1)
         use = [i for i, o in enumerate(tracked) if not overlapped[i] and not o.get("truncated")]
         if not use:
             return {}
-        lifted = [raw.get(_key(tracked[i]["box"]), tracked[i]) for i in use]
-        cfg = res.config
-        z_mono, z_stereo, sigma = gated_box_depths(lifted, res.depth, ctx.calib, cfg, surface_depth)
+        lifted = Objects.from_rows([raw.get(tracked[i]["key"], tracked[i]) for i in use])
+        z_mono, z_stereo, sigma = gated_box_depths(lifted, res.depth, ctx.calib, res, surface_depth)
         out = {}
         for i, zm, zs, sg in zip(use, z_mono, z_stereo, sigma):
             if np.isfinite(zs) and zs > 0 and np.isfinite(zm) and zm > 0:
-                sg = box_statistic_sigma(sg, boxes[i], cfg.scale, cfg.block_size)
+                sg = box_statistic_sigma(sg, boxes[i], res.scale, res.block_size)
                 # the lifted depth's own frame-to-frame noise adds to the stereo depth's
                 out[i] = (math.log(zm / zs), (sg / zs) ** 2 + self.config.range_sigma**2)
         return out

@@ -19,7 +19,8 @@ frame) goes to the side file ``stereo/points`` (binary PLY) for the viewers. Whe
 ran, each object's range is fused with its robust box depth (the road-sign paper: random
 pixels inside the box, sorted, the middle averaged) weighted by the expected errors, and
 vehicles with enough stereo points get a yaw from a rectangle fit seen from above. The
-frame's disparity is kept in memory for later stages (:func:`stereo_result`). Debug
+frame's disparity is the product ``disparity`` (:class:`twin.products.StereoResult`), the
+vehicles' shape yaw the product ``shape_yaw``. Debug
 images: ``disparity`` (colour map), ``bev`` (bird's-eye cloud), ``box_depth`` (samples).
 On a mono source the stage does nothing.
 """
@@ -36,11 +37,16 @@ from twin.calib import Calibration
 from twin.errors import InputError
 from twin.geometry import BevGrid
 from twin.io import ply_bytes
+from twin.lifting import height_sigmas, lift_ground, size_priors
+from twin.objects import Objects, rows
+from twin.products import StereoResult
 from twin.stage import Context, Stage, StageConfig
+from twin.vocab import VEHICLES
+
+from .box_depth import draw_box_samples, fit_rectangle, gated_box_depths, near_face_depth, pixel_point, sample_box
 
 MODES = {"sgbm": cv2.STEREO_SGBM_MODE_SGBM, "hh": cv2.STEREO_SGBM_MODE_HH,
          "sgbm3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY, "hh4": cv2.STEREO_SGBM_MODE_HH4}
-CACHE_KEY = "stereo"
 
 
 @dataclass
@@ -69,17 +75,6 @@ class StereoConfig(StageConfig):
     min_yaw_points: int = 40  # stereo points on an object needed to fit its yaw from shape
     depth_gate: float = 3.0  # a box's stereo depth is taken within this many sigmas of its monocular range ...
     depth_gate_floor: float = 0.25  # ... and at least this fraction of it
-
-
-@dataclass
-class StereoResult:
-    """One frame's stereo output, kept in memory for later stages."""
-
-    disparity: np.ndarray  # (H, W) float32, full-resolution px, NaN unknown
-    depth: np.ndarray  # (H, W) float32, m, NaN unknown
-    xyz: np.ndarray  # (N, 3) float32, ego frame, m
-    rgb: np.ndarray  # (N, 3) uint8, RGB
-    config: "StereoConfig"  # the settings it was computed with (its error model for later stages)
 
 
 def has_ximgproc() -> bool:
@@ -250,20 +245,15 @@ def render_bev(xyz: np.ndarray, rgb: np.ndarray, grid: BevGrid | None = None,
     return img
 
 
-def stereo_result(ctx: Context) -> StereoResult | None:
-    """The stereo stage's result for this frame, when it ran in this process (it is not
-    in the scene files; a stage that needs it after a resume recomputes it with
-    :func:`compute_disparity`)."""
-    return ctx.frame._cache.get(CACHE_KEY)
-
-
 class Stereo(Stage):
     """Disparity, depth and a point cloud of a rectified pair; stereo ranges and yaw of lifted objects."""
 
     name = "stereo"
     Config = StereoConfig
     needs_right = True
-    after = ("lift",)  # refines lifted objects when lifting runs
+    uses = ("objects.box", "objects.cls", "objects.truncated", "objects.size")
+    refines = ("objects.center", "objects.size", "objects.confidence")
+    provides = ("disparity", "shape_yaw")
 
     def __init__(self, config: StereoConfig | None = None) -> None:
         super().__init__(config)
@@ -285,93 +275,60 @@ class Stereo(Stage):
         disp = self.matcher(left.shape[1]).compute(left, right, cfg.scale)
         depth = depth_from_disparity(disp, calib.camera.intrinsics.fx, rig.baseline, rig.doffs)
         xyz, rgb = point_cloud(disp, left, calib, cfg.cloud_stride, cfg.max_depth, cfg.cloud_max_points)
-        return StereoResult(disp, depth, xyz, rgb, cfg)
+        return StereoResult(disp, depth, xyz, rgb, cfg.scale, cfg.block_size, cfg.disparity_sigma, cfg.box_samples,
+                            cfg.depth_gate, cfg.depth_gate_floor)
 
     def process(self, ctx: Context) -> dict:
         right = ctx.frame.right
         if right is None:  # a mono source: nothing to match (keeps default stage lists usable)
             return {}
         res = self.compute(ctx.frame.image, right, ctx.calib)
-        ctx.frame._cache[CACHE_KEY] = res
+        ctx.provide("disparity", res)
         ctx.save("points", ".ply", ply_bytes(res.xyz, res.rgb))
         # drawn only when the run has debug on
         ctx.debug("disparity", lambda: disparity_colormap(res.disparity, self.config.num_disparities))
         ctx.debug("bev", lambda: render_bev(res.xyz, res.rgb))
-        objects = ctx.get("objects")
-        if not objects:
+        objects = ctx.objects
+        objects = objects[objects.has("box") & objects.has("size")]
+        if not len(objects):
             return {}
-        objects = refine_objects(objects, res.depth, ctx.calib, self.config)
-        ctx.debug("box_depth", lambda: draw_samples(ctx.frame.image, res.depth, objects, self.config))
-        return {"objects": objects}
+        refined, shape_yaw = refine_objects(objects, res, ctx.calib, self.config)
+        ctx.provide("shape_yaw", shape_yaw)
+        ctx.debug("box_depth", lambda: draw_samples(ctx.frame.image, res.depth, objects.xyxy, self.config))
+        return {"objects": refined}
 
 
-def object_boxes(objects: list[dict]) -> np.ndarray:
-    return np.array([[o["box"][k] for k in ("x1", "y1", "x2", "y2")] for o in objects]).reshape(-1, 4)
-
-
-def gated_box_depths(objects: list[dict], depth: np.ndarray, calib: Calibration, cfg: StereoConfig,
-                     statistic) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per object (each with a ``box``): the monocular near-face depth of lifting, the
-    box's stereo depth by ``statistic(depth, box, n, z_range=...)`` (a function of
-    :mod:`stages.depth`; NaN where none) and the error one pixel's disparity noise gives
-    it (matching at ``scale`` coarsens it), all ``(N,)`` m.
-
-    The stereo depth is looked for only where the monocular cues allow the object to be
-    (within ``depth_gate`` sigmas, at least ``depth_gate_floor`` of its range): a nearer
-    occluder (or the road) in a far object's box is not the object."""
-    from .depth import stereo_depth_sigma
-    from .lift import SIZE_PRIORS, height_sigmas, lift_ground
-
-    boxes = object_boxes(objects)
-    classes = [o["cls"] for o in objects]
-    mono = lift_ground(calib.camera, boxes, np.array([SIZE_PRIORS.get(c, SIZE_PRIORS["other"]) for c in classes]),
-                       np.array([bool(o.get("truncated")) for o in objects], bool), height_sigma=height_sigmas(classes))
-    gate = np.maximum(cfg.depth_gate * mono["near_sigma"], cfg.depth_gate_floor * mono["near_depth"])
-    z = np.array([statistic(depth, b, cfg.box_samples, z_range=(zm - g, zm + g))
-                  for b, zm, g in zip(boxes, mono["near_depth"], gate)], np.float64).reshape(-1)
-    sigma = stereo_depth_sigma(z, calib.camera.intrinsics.fx, calib.baseline, cfg.disparity_sigma / cfg.scale)
-    return mono["near_depth"], z, sigma
-
-
-def refine_objects(objects: list[dict], depth: np.ndarray, calib: Calibration, cfg: StereoConfig) -> list[dict]:
-    """Objects with their range fused from stereo (robust box depth) and the ground-plane
-    cues, and a yaw from the shape of their stereo points seen from above where enough
-    points exist. Convention: ego frame, metres, radians."""
-    from .depth import fit_rectangle, near_face_depth, pixel_point, sample_box
-    from .lift import SIZE_PRIORS, height_sigmas, lift_ground
-
+def refine_objects(objects: Objects, res: StereoResult, calib: Calibration,
+                   cfg: StereoConfig) -> tuple[list[dict], dict[int, float]]:
+    """Rows (by key) of the objects with their range fused from stereo (robust box depth)
+    and the ground-plane cues, and the yaw (by key) from the shape of their stereo points
+    seen from above where enough points exist. Convention: ego frame, metres, radians."""
     cam = calib.camera
-    lifted = [o for o in objects if o.get("box") and o.get("size")]
-    if not lifted:
-        return objects
-    boxes = object_boxes(lifted)
-    sizes = np.array([SIZE_PRIORS.get(o["cls"], SIZE_PRIORS["other"]) for o in lifted])
-    trunc = np.array([bool(o.get("truncated")) for o in lifted])
-    hs = height_sigmas([o["cls"] for o in lifted])
-    _, z, sigma = gated_box_depths(lifted, depth, calib, cfg, near_face_depth)
+    depth = res.depth
+    _, z, sigma = gated_box_depths(objects, depth, calib, res, near_face_depth)
     sigma = np.hypot(sigma, 0.03 * z)  # plus the object's own extent: which part is its near face
-    res = lift_ground(cam, boxes, sizes, trunc, height_sigma=hs, extra_z=z, extra_sigma=sigma)
-    out = {id(o): o for o in objects}
-    for o, b, zi, ctr, size, conf in zip(lifted, boxes, z, res["center"], res["size"], res["confidence"]):
-        new = dict(o, center=[round(float(x), 4) for x in ctr], size=[round(float(x), 4) for x in size],
-                   confidence=round(float(conf), 3))
-        if np.isfinite(zi) and o["cls"] in ("car", "truck", "bus"):
+    fused = lift_ground(cam, objects.xyxy, size_priors(objects.cls), objects.flag("truncated"),
+                        height_sigma=height_sigmas(objects.cls), extra_z=z, extra_sigma=sigma)
+    shape_yaw: dict[int, float] = {}
+    vehicles = objects.of_class(VEHICLES)
+    for i, (b, zi, size) in enumerate(zip(objects.xyxy, z, fused["size"])):
+        if np.isfinite(zi) and vehicles[i]:
             u, v, zz = sample_box(depth, b, cfg.box_samples * 2)
             near = np.abs(zz - zi) < 0.5 * size[0] + 1.0  # the object's own surface, not background
             if near.sum() >= cfg.min_yaw_points:
                 fit = fit_rectangle(pixel_point(cam, u[near], v[near], zz[near])[:, :2],
                                     min_size=(float(size[0]), float(size[1])), viewpoint=tuple(cam.t[:2]))
-                # the shape fixes the axis modulo pi: keep the heading nearest the lane direction
-                new["yaw"] = round(float(fit.yaw), 4)
-        out[id(o)] = new
-    return [out[id(o)] for o in objects]
+                # the shape fixes the axis modulo pi only
+                shape_yaw[int(objects.key[i])] = round(float(fit.yaw), 4)
+    vec = lambda a: [[round(float(x), 4) for x in row] for row in a]  # noqa: E731
+    refined = rows(objects.key, center=vec(fused["center"]), size=vec(fused["size"]),
+                   confidence=[round(float(c), 3) for c in fused["confidence"]])
+    return refined, shape_yaw
 
 
-def draw_samples(image: np.ndarray, depth: np.ndarray, objects: list[dict], cfg: StereoConfig) -> np.ndarray:
-    from .depth import draw_box_samples, sample_box
-
+def draw_samples(image: np.ndarray, depth: np.ndarray, boxes: np.ndarray, cfg: StereoConfig) -> np.ndarray:
     out = image
-    for b in object_boxes([o for o in objects if o.get("box")]):
+    for b in boxes:
         u, v, z = sample_box(depth, b, cfg.box_samples)
         out = draw_box_samples(out, b, u, v, z, cfg.box_keep)
     return out

@@ -17,11 +17,12 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from twin.lifting import measurement_cov
+from twin.objects import box_array, box_iou, rows
 from twin.stage import Context, Stage, StageConfig
+from twin.vocab import VEHICLES
 
 from .draw import bev_view, draw_boxes
-
-VEHICLES = {"car", "truck", "bus"}
 
 
 @dataclass
@@ -48,39 +49,6 @@ class TrackState:
     misses: int = 0
     moving: bool = False
     was_moving: bool = False
-
-
-def box_area(x: np.ndarray) -> np.ndarray:
-    """Areas of xyxy boxes ``(..., 4)``."""
-    return (x[..., 2] - x[..., 0]) * (x[..., 3] - x[..., 1])
-
-
-def box_intersection(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Pairwise intersection areas ``(N, M)`` of ``(N, 4)`` and ``(M, 4)`` xyxy boxes."""
-    a, b = a.reshape(-1, 1, 4), b.reshape(1, -1, 4)
-    w = np.clip(np.minimum(a[..., 2], b[..., 2]) - np.maximum(a[..., 0], b[..., 0]), 0, None)
-    h = np.clip(np.minimum(a[..., 3], b[..., 3]) - np.maximum(a[..., 1], b[..., 1]), 0, None)
-    return w * h
-
-
-def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Pairwise IoU of ``(N, 4)`` and ``(M, 4)`` xyxy boxes."""
-    inter = box_intersection(a, b)
-    return inter / np.maximum(box_area(a.reshape(-1, 1, 4)) + box_area(b.reshape(1, -1, 4)) - inter, 1e-9)
-
-
-def measurement_cov(xy: np.ndarray, origin: np.ndarray, rel_sigma: float, confidence: float = 1.0) -> np.ndarray:
-    """2x2 covariance of a lifted ground point: long along the viewing ray (range error
-    grows with range), narrow across it, inflated where lifting had little to go on
-    (truncated boxes, objects at the horizon: low ``confidence``)."""
-    d = xy - origin
-    r = max(float(np.linalg.norm(d)), 1.0)
-    u = d / r
-    inflate = 1.0 / max(confidence, 0.1)
-    s_r = (0.2 + rel_sigma * r) * inflate
-    s_t = (0.1 + 0.005 * r) * inflate
-    R = np.array([[u[0], -u[1]], [u[1], u[0]]])
-    return R @ np.diag([s_r**2, s_t**2]) @ R.T
 
 
 def ego_transform(dt: float, speed: float | None, yaw_rate: float | None) -> tuple[np.ndarray, np.ndarray]:
@@ -161,6 +129,10 @@ class Tracker:
         self.last_time: float | None = None
 
     def step(self, objects: list[dict], timestamp: float, ego: dict | None, origin: np.ndarray) -> list[dict]:
+        """Tracked copies of the objects that have a box and a 3D centre, with
+        ``track_id``, the filtered ``center`` and, once confirmed, ``velocity``, ``speed``,
+        a ``yaw`` from the velocity of fast ones and a ``motion`` state where the ego's
+        motion is known; objects without a centre are left out."""
         cfg = self.cfg
         dt = 0.1 if self.last_time is None else max(timestamp - self.last_time, 1e-3)
         self.last_time = timestamp
@@ -173,9 +145,8 @@ class Tracker:
         for o in objects:
             if o.get("center") is None or o.get("box") is None:
                 continue
-            b = o["box"]
             xy = np.array(o["center"][:2])
-            dets.append(dict(o, _box=np.array([b["x1"], b["y1"], b["x2"], b["y2"]]), _xy=xy,
+            dets.append(dict(o, _box=box_array(o["box"]), _xy=xy,
                              _R=measurement_cov(xy, origin, cfg.range_sigma, o.get("confidence", 1.0))))
         high = [j for j, d in enumerate(dets) if d["score"] >= cfg.high_score]
         low = [j for j, d in enumerate(dets) if d["score"] < cfg.high_score]
@@ -233,8 +204,6 @@ class Tracker:
                     t.was_moving |= t.moving
                     o["motion"] = "moving" if t.moving else ("stopped" if t.was_moving else "parked")
             out.append(o)
-        # objects without a 3D centre pass through untracked
-        out += [o for o in objects if o.get("center") is None or o.get("box") is None]
         return out
 
     def state(self) -> dict:
@@ -257,9 +226,12 @@ class Track(Stage):
 
     name = "track"
     Config = TrackConfig
-    requires = ("lift",)
-    after = ("stereo", "ego")  # stereo-refined positions and the ego stage's motion, when they run
+    consumes = ("objects.center", "objects.box", "objects.cls", "objects.score")
+    uses = ("objects.confidence", "ego", "shape_yaw")
+    refines = ("objects.center",)
+    provides = ("objects.track_id", "objects.velocity", "objects.speed", "objects.yaw", "objects.motion")
     stateful = True
+    state_types = (TrackState,)
 
     def __init__(self, config: TrackConfig | None = None) -> None:
         super().__init__(config)
@@ -271,13 +243,18 @@ class Track(Stage):
 
     def process(self, ctx: Context) -> dict:
         origin = ctx.calib.camera.t[:2]
-        objs = self.tracker.step(ctx.get("objects", []), ctx.frame.timestamp,
-                                   ctx.get("ego") or ctx.frame.ego, origin)
-        ids = [o for o in objs if o.get("track_id") is not None]
+        tracked = self.tracker.step(ctx.get("objects", []), ctx.frame.timestamp,
+                                    ctx.get("ego") or ctx.frame.ego, origin)
+        # a fast track's heading is its velocity's; else the shape of its stereo points, where known
+        shape_yaw = ctx.product("shape_yaw") or {}
+        for o in tracked:
+            if o.get("yaw") is None:
+                o["yaw"] = shape_yaw.get(o["key"])
         if ctx.frame.load_image is not None:
-            ctx.debug("ids", lambda: draw_boxes(ctx.frame.image, ids, track_label))
-        ctx.debug("bev", lambda: bev_view(ids, label=lambda o: f"#{o['track_id']}"))
-        return {"objects": objs}
+            ctx.debug("ids", lambda: draw_boxes(ctx.frame.image, tracked, track_label))
+        ctx.debug("bev", lambda: bev_view(tracked, label=lambda o: f"#{o['track_id']}"))
+        fields = ("track_id", "center", "velocity", "speed", "yaw", "motion")
+        return {"objects": rows([o["key"] for o in tracked], **{f: [o.get(f) for o in tracked] for f in fields})}
 
     def state_dict(self) -> dict:
         return self.tracker.state()

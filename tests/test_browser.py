@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 import pytest
 
-from twin.viewer import colors
+from twin import palette
 from twin.viewer.screenshots import (Browser, browser_unavailable, sample_run, screenshot_rerun,
                                      screenshot_viser)
 
@@ -60,8 +60,8 @@ def _check(name: str, img: np.ndarray, browser: Browser) -> None:
 def test_viser_page(run_dir, browser):
     img = screenshot_viser(run_dir, size=SIZE, browser=browser)
     # lanes (yellow centre line), the red light and lit brake lamps are on screen
-    assert _has_color(img, colors.LANE_COLORS["yellow"], 60, 50)
-    assert _has_color(img, colors.BRAKE_LIT, 70)
+    assert _has_color(img, palette.LANE_COLORS["yellow"], 60, 50)
+    assert _has_color(img, palette.BRAKE_LIT, 70)
     _check("viser", img, browser)
 
 
@@ -70,5 +70,5 @@ def test_rerun_web_viewer(run_dir, browser, tmp_path):
 
     rrd = record_run(run_dir, tmp_path / "twin.rrd", play_state="following").path
     img = screenshot_rerun(rrd, SIZE, browser=browser)
-    assert _has_color(img, colors.LANE_COLORS["yellow"], 60, 50)
+    assert _has_color(img, palette.LANE_COLORS["yellow"], 60, 50)
     _check("rerun", img, browser)

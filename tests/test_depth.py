@@ -1,4 +1,4 @@
-"""Robust box depth, range fusion, yaw fit and ``twin eval depth``."""
+"""Robust box depth, depth errors, yaw fit and ``twin eval depth``."""
 
 from __future__ import annotations
 
@@ -12,10 +12,9 @@ import pytest
 
 from twin.errors import InputError
 from twin.geometry import Camera, Intrinsics
-from twin.stages.depth import (box_pixel_range, center_depth, choose_yaw, draw_box_samples, fit_rectangle,
-                               fit_yaw_lshape, fuse_ranges, ground_range, ground_range_sigma, median_box_depth,
-                               middle_mask, middle_mean, pixel_point, robust_box_depth, sample_box,
-                               stereo_depth_sigma, yaw_from_velocity)
+from twin.stages.box_depth import (box_pixel_range, center_depth, draw_box_samples, fit_rectangle,
+                                   median_box_depth, middle_mask, middle_mean, pixel_point, robust_box_depth,
+                                   sample_box, stereo_depth_sigma)
 
 from .conftest import data_path
 from .golden import assert_golden
@@ -69,7 +68,7 @@ def test_robust_depth_beats_centre_pixel_with_a_hole_and_background():
     assert math.isnan(center_depth(depth, (500, 500, 600, 600)))
 
 
-# -- errors and fusion ---------------------------------------------------------------------
+# -- errors --------------------------------------------------------------------------------
 
 def test_stereo_sigma_grows_with_depth_squared():
     s10 = stereo_depth_sigma(10.0, 720.0, 0.54, 0.5)
@@ -81,41 +80,14 @@ def test_stereo_sigma_grows_with_depth_squared():
     np.testing.assert_allclose(stereo_depth_sigma(np.array([10.0, 20.0]), 720.0, 0.54, 0.5), [s10, 4 * s10])
 
 
-def test_ground_sigma_grows_with_pitch_error_and_range():
-    a = ground_range_sigma(10.0, 1.65, pitch_sigma=0.01, v_sigma=0.0)
-    assert a == pytest.approx(100 / 1.65 * 0.01)
-    assert ground_range_sigma(20.0, 1.65, 0.01, 0.0) == pytest.approx(4 * a)
-    assert ground_range_sigma(10.0, 1.65, 0.02, 0.0) == pytest.approx(2 * a)
-    # a pitch error moves the range like the closed form h / tan(theta) says
-    theta = math.atan(1.65 / 10.0)
-    assert 1.65 / math.tan(theta - 0.001) - 10.0 == pytest.approx(ground_range_sigma(10.0, 1.65, 0.001, 0.0), rel=0.05)
-
-
-def test_fusion_weights_by_inverse_variance():
-    z, s = fuse_ranges(10.0, 0.1, 12.0, 1.0)
-    assert z == pytest.approx((10 / 0.01 + 12 / 1.0) / (1 / 0.01 + 1))
-    assert s == pytest.approx(math.sqrt(1 / (100 + 1)))
-    assert s < 0.1
-    z, s = fuse_ranges(10.0, 1.0, 12.0, 1.0)
-    assert z == pytest.approx(11.0)
-    assert fuse_ranges(float("nan"), 0.1, 12.0, 1.0) == (12.0, 1.0)
-    assert fuse_ranges(10.0, 0.1, None, None) == (10.0, 0.1)
-    assert fuse_ranges(10.0, 0.0, 12.0, 2.0) == (12.0, 2.0)  # a zero sigma is no estimate
-    assert all(math.isnan(x) for x in fuse_ranges(None, None, None, None))
-
-
 # -- 3D positions --------------------------------------------------------------------------
 
-def test_pixel_point_and_ground_range(asym_intrinsics):
+def test_pixel_point(asym_intrinsics):
     k = asym_intrinsics
     cam = Camera.mounted(k, height=1.5)
     p = pixel_point(cam, k.cx + 52.0, k.cy + 48.0, 15.0)
     # camera X = x Z / fx, Y = y Z / fy (fx != fy), then ego: x = Z, y = -X, z = h - Y
     np.testing.assert_allclose(p[0], [15.0, -52.0 * 15 / k.fx, 1.5 - 48.0 * 15 / k.fy], atol=1e-9)
-    # a box whose bottom edge sits 48 px below the principal point meets the ground at fy h / 48
-    z, ok = ground_range(cam, [[k.cx - 20, 100.0, k.cx + 20, k.cy + 48.0], [10, 10, 30, 20]])
-    assert ok.tolist() == [True, False]
-    assert z[0] == pytest.approx(k.fy * 1.5 / 48.0)
 
 
 # -- yaw ------------------------------------------------------------------------------------
@@ -141,8 +113,6 @@ def test_lshape_fit_recovers_yaw_size_and_centre(yaw):
     assert -math.pi / 2 <= f.yaw < math.pi / 2
     assert f.size[0] == pytest.approx(4.5, abs=0.2) and f.size[1] == pytest.approx(1.8, abs=0.2)
     assert np.hypot(f.centre[0] - 15, f.centre[1] - 3) < 0.2
-    y2, c2, s2 = fit_yaw_lshape(pts)
-    assert (y2, c2, s2) == (f.yaw, f.centre, f.size)
     assert f.corners().shape == (4, 2)
 
 
@@ -155,21 +125,6 @@ def test_partial_view_extends_away_from_the_camera():
     assert np.hypot(*f.centre) > np.hypot(*rear_only.mean(axis=0)) + 1.5
     with pytest.raises(ValueError):
         fit_rectangle(pts[:2])
-
-
-def test_yaw_sources_in_order():
-    assert yaw_from_velocity([0.1, 0.0]) is None
-    assert yaw_from_velocity([0.0, 5.0]) == pytest.approx(math.pi / 2)
-    # shape axis (mod pi) turned to agree with the motion
-    assert choose_yaw(0.2, motion_yaw=0.2 + math.pi - 0.1) == pytest.approx(wrap(0.2 + math.pi))
-    assert choose_yaw(0.2, motion_yaw=0.25) == pytest.approx(0.2)
-    assert choose_yaw(None, motion_yaw=1.0) == pytest.approx(1.0)
-    assert choose_yaw(None, None, lane_yaw=0.05) == pytest.approx(0.05)
-    assert choose_yaw(-1.4, None, lane_yaw=math.pi) == pytest.approx(wrap(-1.4 + math.pi))
-
-
-def wrap(a):
-    return (a + math.pi) % (2 * math.pi) - math.pi
 
 
 def test_golden_box_depth_samples():

@@ -5,21 +5,24 @@ import numpy as np
 import pytest
 
 from twin.errors import InputError
-from twin.stages.detect import (BoxFiles, Detect, DetectConfig, Detections, confirm_people, crop_around,
-                                drop_vehicle_parts, frame_key, to_scene)
+from twin.objects import Objects, box_iou
+from twin.stages.detect import (BoxFiles, Detect, DetectConfig, confirm_people, crop_around, drop_vehicle_parts,
+                                frame_key, to_scene)
 from twin.stages.detectors.yolo import decode, letterbox, parse_names
 
 from .conftest import data_path
 
 
 def test_to_scene_routes_classes_and_flags_truncation():
-    det = Detections(np.array([[0, 10, 50, 60], [100, 10, 120, 60], [200, 5, 220, 40], [300, 20, 340, 50.0]]),
+    det = Objects.create(np.array([[0, 10, 50, 60], [100, 10, 120, 60], [200, 5, 220, 40], [300, 20, 340, 50.0]]),
                      np.array([0.9, 0.8, 0.7, 0.6]), ["car", "traffic_light", "stop_sign", "person"])
     s = to_scene(det, 640, 360)
     assert [o["cls"] for o in s["objects"]] == ["car", "person"]
     assert s["objects"][0]["truncated"] and not s["objects"][1]["truncated"]
     assert s["traffic_lights"][0]["box"]["x1"] == 100
     assert s["signs"][0]["kind"] == "stop"
+    # each collection's rows are keyed by their index in it
+    assert [[x["key"] for x in s[k]] for k in ("objects", "traffic_lights", "signs")] == [[0, 1], [0], [0]]
 
 
 @pytest.mark.parametrize("path,expected", [("/a/b/000123.png", 123), ("/x/frame_7.jpg", 7), (None, 5), ("/a/b/c.png", 5)])
@@ -31,14 +34,14 @@ def test_jsonl_and_kitti_box_files(tmp_path):
     jl = tmp_path / "boxes.jsonl"
     jl.write_text(json.dumps({"frame": 3, "cls": "car", "score": 0.7, "box": [1, 2, 30, 40]}) + "\n\n")
     files = BoxFiles(jl)
-    assert files.get(3).classes == ["car"] and len(files.get(4)) == 0
+    assert files.get(3).cls.tolist() == ["car"] and len(files.get(4)) == 0
     (tmp_path / "label_2").mkdir()
     (tmp_path / "label_2" / "000001.txt").write_text(
         "Car 0.00 0 -1.5 10 20 110 90 1.5 1.6 3.9 1.0 1.6 12.0 -1.5\n"
         "DontCare -1 -1 -10 1 1 5 5 -1 -1 -1 -1000 -1000 -1000 -10\n"
         "Pedestrian 0.00 1 0.2 300 40 330 120 1.8 0.6 0.8 -3 1.6 15 0.1\n")
     kit = BoxFiles(tmp_path / "label_2").get(1)
-    assert kit.classes == ["car", "person"]
+    assert kit.cls.tolist() == ["car", "person"]
     bad = tmp_path / "bad.jsonl"
     bad.write_text('{"frame": 1}\n')
     with pytest.raises(InputError, match="bad.jsonl:1"):
@@ -91,10 +94,11 @@ def test_user_yolo_model_through_the_stage(tmp_path):
     from twin.geometry import Camera, Intrinsics
 
     cal = Calibration(Camera.mounted(Intrinsics(100, 100, 64, 64, 128, 128), 1.5))
-    frag = stage.process(Context(FrameInput(0, 0.0, cal, load_image=lambda: img), None, {}, lambda n, i: None))
+    frag = stage.process(Context(FrameInput(0, 0.0, cal, load_image=lambda: img), None, {}, debug=lambda n, i: None))
     car = frag["objects"][0]
     assert car["cls"] == "car" and car["box"] == {"x1": 48.0, "y1": 32.0, "x2": 80.0, "y2": 96.0}
     assert frag["objects"][1]["cls"] == "person"
+    assert [o["key"] for o in frag["objects"]] == [0, 1]  # detection creates the rows, keyed 0..N-1
 
 
 def test_missing_model_is_one_clear_error(tmp_path):
@@ -109,10 +113,8 @@ def test_bundled_nanodet_finds_kitti_cars():
     img_path = data_path("kitti-object", "training", "image_2", "000003.png")
     stage = Detect()
     det = stage.detect(cv2.imread(str(img_path)))
-    cars = det.boxes[[c in ("car", "truck", "bus") for c in det.classes]]
+    cars = det.xyxy[det.of_class(("car", "truck", "bus"))]
     # the labelled car of this frame: 614 182 727 285
-    from twin.stages.track import box_iou
-
     assert box_iou(cars, np.array([[614.2, 181.8, 727.3, 284.8]])).max() > 0.7
 
 
@@ -126,14 +128,16 @@ def test_bundled_nanodet_finds_kitti_cars():
     ((238, 130, 270, 205), 0.4, False),  # beside the car: more than a few pixels out
 ])
 def test_drop_vehicle_parts(person, score, dropped):
-    det = Detections(np.array([[100, 100, 250, 200], person], np.float64), np.array([0.8, score]), ["car", "person"])
+    det = Objects.create(np.array([[100, 100, 250, 200], person], np.float64), np.array([0.8, score]),
+                         ["car", "person"])
     out = drop_vehicle_parts(det)
-    assert out.classes == (["car"] if dropped else ["car", "person"])
-    assert len(out.boxes) == len(out.scores) == len(out)
+    assert out.cls.tolist() == (["car"] if dropped else ["car", "person"])
+    assert len(out.xyxy) == len(out.score) == len(out.key) == len(out)
 
 
 def test_drop_vehicle_parts_without_vehicles_keeps_everything():
-    det = Detections(np.array([[0, 0, 10, 30], [2, 2, 8, 20]], np.float64), np.array([0.5, 0.4]), ["person", "bicycle"])
+    det = Objects.create(np.array([[0, 0, 10, 30], [2, 2, 8, 20]], np.float64), np.array([0.5, 0.4]),
+                         ["person", "bicycle"])
     assert drop_vehicle_parts(det) is det
 
 
@@ -167,9 +171,9 @@ def _scene():
 def test_confirm_people(people, box, score, kept, checked):
     img = _scene()
     second = FakeSecond(img, people)
-    det = Detections(np.array([box, [200, 50, 300, 150]], np.float64), np.array([score, 0.5]), ["person", "car"])
+    det = Objects.create(np.array([box, [200, 50, 300, 150]], np.float64), np.array([score, 0.5]), ["person", "car"])
     out = confirm_people(det, img, second, below=0.6)
-    assert out.classes == (["person", "car"] if kept else ["car"])  # cars are never checked
+    assert out.cls.tolist() == (["person", "car"] if kept else ["car"])  # cars are never checked
     assert second.calls == checked
 
 
@@ -187,9 +191,9 @@ def test_second_network_drops_a_sign_taken_for_a_person_and_keeps_pedestrians():
     sign = cv2.imread(str(data_path("kitti2015-stereo", "training", "image_2", "000046_10.png")))
     walker = cv2.imread(str(data_path("kitti-object", "training", "image_2", "000000.png")))
     stage = Detect(DetectConfig())
-    det = Detections(np.array([[17.0, 160.2, 33.3, 205.5]]), np.array([0.385]), ["person"])
+    det = Objects.create(np.array([[17.0, 160.2, 33.3, 205.5]]), np.array([0.385]), ["person"])
     assert len(confirm_people(det, sign, stage._second_opinion)) == 0
-    det = Detections(np.array([[712.4, 143.0, 810.7, 307.9]]), np.array([0.4]), ["person"])
+    det = Objects.create(np.array([[712.4, 143.0, 810.7, 307.9]]), np.array([0.4]), ["person"])
     assert len(confirm_people(det, walker, stage._second_opinion)) == 1
 
 

@@ -7,7 +7,7 @@ import pytest
 from twin.geometry import Camera
 from twin.stages.ego import (camera_to_ego, feature_cell, fit_rigid_2d, ground_odometry, grid_corners,
                              stereo_odometry)
-from twin.stages.flow import EgoMotion, static_flow
+from twin.flowfield import EgoMotion, static_flow
 
 from .conftest import data_path
 

@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 
 from twin.geometry import Camera
-from twin.stages.flow import (EgoMotion, FlowConfig, FlowEngine, analyse, box_motion, box_tracks, compute_flow,
-                              cuboid_depth, draw_clusters, ego_flow_dbscan, fit_displacement,
-                              fit_fundamental, flow_to_color, ground_flow, sample_flow, sampson_distance,
-                              static_flow)
+from twin.flowfield import EgoMotion, ground_flow, sample_flow, sampson_distance, static_flow
+from twin.stages.box_flow import box_motion, box_tracks, cuboid_depth, fit_displacement
+from twin.stages.flow import (FlowConfig, FlowEngine, analyse, compute_flow, draw_clusters, ego_flow_dbscan,
+                              fit_fundamental, flow_to_color)
 
 from .golden import assert_golden
 

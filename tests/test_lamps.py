@@ -10,10 +10,12 @@ import cv2
 import numpy as np
 import pytest
 
+from twin.plan import merge_fragment
 from twin.stage import Context, FrameInput
-from twin.stages.lamps import (REGIONS, Brake, BrakeConfig, BrakeFilter, Indicator, IndicatorConfig, blink_fit,
-                               brake_ratio, classify_indicator, draw_blink_trace, draw_brake, faces_camera,
-                               lamp_energy, lamp_regions, occluders_of, visible_mask)
+from twin.stages.brake import Brake, BrakeConfig, BrakeFilter, brake_ratio, draw_brake
+from twin.stages.indicator import Indicator, IndicatorConfig, draw_blink_trace
+from twin.stages.lamp_signals import (REGIONS, blink_fit, classify_indicator, faces_camera, lamp_energy, lamp_regions,
+                                      occluders_of, visible_mask)
 
 from .golden import assert_golden
 
@@ -223,10 +225,11 @@ def run_stages(frames):
     brake, indicator = Brake(), Indicator()
     out = []
     for f, obj in frames:
-        outputs = {"track": {"objects": [obj]}}
-        outputs["brake"] = brake.process(Context(f, None, outputs, lambda n, i: None))
-        outputs["indicator"] = indicator.process(Context(f, None, outputs, lambda n, i: None))
-        o = outputs["indicator"]["objects"][0]
+        scene = {"objects": [obj]}  # as tracking left it
+        for stage in (brake, indicator):
+            frag = stage.process(Context(f, None, scene, debug=lambda n, i: None, stage=stage.name))
+            merge_fragment(scene, stage, frag)  # only the field the stage declares
+        o = scene["objects"][0]
         out.append((o["brake"], o["indicator"]))
     return out, brake, indicator
 
@@ -267,15 +270,21 @@ def test_stage_state_round_trips_and_ignores_other_classes():
     assert b2.filters == {}
     f, obj = next(drawn_frames(1, lambda t: (True, False, False)))
     person = dict(obj, cls="person")
-    res = Brake().process(Context(f, None, {"track": {"objects": [person]}}, lambda n, i: None))
-    assert "brake" not in res["objects"][0]
+    res = Brake().process(Context(f, None, {"objects": [person]}, debug=lambda n, i: None))
+    assert res == {"objects": []}  # a person gets no brake field: the stage returns no row for it
 
 
 def test_registered():
-    from twin.stages import STAGES
+    from twin.plan import order_stages
+    from twin.stages import STAGES, Detect, Lift, Track
 
     assert STAGES["brake"] is Brake and STAGES["indicator"] is Indicator
-    assert Brake.requires == Indicator.requires == ("track",)
+    # both read the track ids tracking provides, so they run after it
+    assert "objects.track_id" in Track.provides
+    assert "objects.track_id" in Brake.consumes and "objects.track_id" in Indicator.consumes
+    b, i, t = Brake(), Indicator(), Track()
+    order = order_stages([b, i, t, Detect(), Lift()])
+    assert order.index(t) < order.index(b) and order.index(t) < order.index(i)
 
 
 # -- golden images ------------------------------------------------------------------------

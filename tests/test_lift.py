@@ -2,7 +2,8 @@ import numpy as np
 import pytest
 
 from twin.geometry import Camera, Intrinsics
-from twin.stages.lift import SIZE_PRIORS, lift_ground, lift_mounted, near_depth_from_height
+from twin.lifting import lift_ground, lift_mounted, near_depth_from_height
+from twin.vocab import SIZE_PRIORS
 
 K = Intrinsics(fx=721.0, fy=707.0, cx=611.5, cy=178.25, width=1242, height=375)
 

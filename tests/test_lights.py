@@ -8,9 +8,11 @@ import cv2
 import numpy as np
 import pytest
 
+from twin.plan import merge_fragment, scene_document
 from twin.stage import Context, FrameInput
-from twin.stages.lights import (LightReading, LightsConfig, LightTracker, Lights, arrow_direction, classify_crop,
-                                draw_decision, is_flashing, orient, transition_matrix)
+from twin.stages.traffic_lights import (LightReading, LightTracker, TrafficLights, TrafficLightsConfig,
+                                        arrow_direction, classify_crop, draw_decision, is_flashing, orient,
+                                        transition_matrix)
 
 from .conftest import data_path
 from .golden import assert_golden
@@ -150,14 +152,14 @@ def reading(state: str, confidence: float = 4.0) -> LightReading:
 
 
 def test_transition_matrix_is_stochastic_and_follows_the_cycle():
-    T = transition_matrix(LightsConfig())
+    T = transition_matrix(TrafficLightsConfig())
     assert np.allclose(T.sum(axis=0), 1.0)
     red, yellow, green = 0, 1, 2
     assert T[green, red] > T[yellow, red] and T[yellow, green] > T[red, green] and T[red, yellow] > T[green, yellow]
 
 
 def test_tracker_keeps_ids_of_moving_boxes_and_switches_on_confident_change():
-    tr = LightTracker(LightsConfig())
+    tr = LightTracker(TrafficLightsConfig())
     box = np.array([[100.0, 50.0, 104.0, 60.0]])
     states = []
     for i in range(12):
@@ -169,7 +171,7 @@ def test_tracker_keeps_ids_of_moving_boxes_and_switches_on_confident_change():
 
 
 def test_tracker_holds_through_an_ambiguous_frame():
-    tr = LightTracker(LightsConfig())
+    tr = LightTracker(TrafficLightsConfig())
     box = np.array([[10.0, 10.0, 20.0, 40.0]])
     for i in range(5):
         tr.step([reading("red")], box, i * 0.1)
@@ -178,7 +180,7 @@ def test_tracker_holds_through_an_ambiguous_frame():
 
 
 def test_two_lights_get_two_ids():
-    tr = LightTracker(LightsConfig())
+    tr = LightTracker(TrafficLightsConfig())
     boxes = np.array([[10.0, 10.0, 20.0, 40.0], [200.0, 10.0, 210.0, 40.0]])
     out = tr.step([reading("red"), reading("green")], boxes, 0.0)
     again = tr.step([reading("red"), reading("green")], boxes[::-1], 0.1)
@@ -187,7 +189,7 @@ def test_two_lights_get_two_ids():
 
 
 def test_flashing_yellow_is_detected_and_keeps_its_colour():
-    tr = LightTracker(LightsConfig())
+    tr = LightTracker(TrafficLightsConfig())
     box = np.array([[10.0, 10.0, 20.0, 40.0]])
     out = None
     for i in range(40):  # 1 Hz: lit 0.5 s, dark 0.5 s
@@ -204,9 +206,9 @@ def test_steady_light_is_not_flashing():
 
 
 def test_tracker_state_round_trips_through_pickle():
-    tr = LightTracker(LightsConfig())
+    tr = LightTracker(TrafficLightsConfig())
     tr.step([reading("green")], np.array([[1.0, 1.0, 5.0, 15.0]]), 0.0)
-    fresh = LightTracker(LightsConfig())
+    fresh = LightTracker(TrafficLightsConfig())
     fresh.load(pickle.loads(pickle.dumps(tr.state())))
     assert fresh.next_id == 2 and fresh.tracks[0].probs.argmax() == 2
     fresh.load(None)
@@ -232,14 +234,17 @@ def frame_with_lights(lit: list[str], index: int = 0) -> tuple[FrameInput, list[
 
 
 def test_stage_writes_state_track_ids_and_debug_image():
-    stage = Lights()
+    stage = TrafficLights()
     images = {}
     outs = []
     for i in range(3):
         f, dets = frame_with_lights(["red", "green"], i)
-        ctx = Context(f, None, {"detect": {"traffic_lights": dets}},
-                      lambda name, img: images.__setitem__(name, img() if callable(img) else img))
-        outs.append(stage.process(ctx)["traffic_lights"])
+        scene = {"traffic_lights": dets}
+        ctx = Context(f, None, scene, debug=lambda name, img: images.__setitem__(name, img() if callable(img) else img))
+        frag = stage.process(ctx)
+        assert [x["key"] for x in frag["traffic_lights"]] == [0, 1]
+        merge_fragment(ctx.scene, stage, frag)  # only the fields the stage declares
+        outs.append(scene_document(ctx.scene)["traffic_lights"])
     last = outs[-1]
     assert [x["state"] for x in last] == ["red", "green"]
     assert [x["track_id"] for x in last] == [x["track_id"] for x in outs[0]]
@@ -260,15 +265,20 @@ def test_stage_without_lights_does_not_decode_the_image():
 
     calib = Calibration(Camera.mounted(Intrinsics(150.0, 150.0, 100.0, 60.0, 200, 120), 1.5))
     f = FrameInput(0, 0.0, calib, load_image=boom)
-    assert Lights().process(Context(f, None, {"detect": {"traffic_lights": []}}, lambda n, i: None)) == \
+    assert TrafficLights().process(Context(f, None, {"traffic_lights": []}, debug=lambda n, i: None)) == \
         {"traffic_lights": []}
 
 
 def test_registered():
     from twin.eval import EVALUATIONS
-    from twin.stages import STAGES
+    from twin.plan import order_stages
+    from twin.stages import STAGES, Detect
 
-    assert STAGES["traffic_lights"] is Lights and Lights.requires == ("detect",)
+    # it reads the boxes detection creates, so it runs after detect
+    assert STAGES["traffic_lights"] is TrafficLights and TrafficLights.consumes == ("traffic_lights.box",)
+    assert "traffic_lights.box" in Detect.provides
+    tl, det = TrafficLights(), Detect()
+    assert order_stages([tl, det]) == [det, tl]
     assert EVALUATIONS["traffic-lights"] == EVALUATIONS["lights"] == "twin.eval.lights"
 
 

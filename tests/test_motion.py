@@ -6,12 +6,12 @@ import pytest
 
 from twin.geometry import Camera, Intrinsics
 from twin.kitti import FRAME_INTERVAL
-from twin.stages.depth import box_statistic_sigma
-from twin.stages.flow import BoxMotion
+from twin.lifting import measurement_cov
+from twin.stages.box_depth import box_statistic_sigma
+from twin.stages.box_flow import BoxMotion
 from twin.stages.motion import (Fit, MotionClassifier, MotionConfig, decide, draw_motion, fit_velocity, label,
                                 scale_cov, scale_estimate, speed_significance, unexplained_velocity,
                                 visible_face_depth)
-from twin.stages.track import measurement_cov
 
 from .conftest import data_path
 from .golden import assert_golden

@@ -4,6 +4,7 @@ import json
 
 import pytest
 
+from twin.plan import merge_fragment
 from twin.sources import open_source
 from twin.stage import Context
 from twin.stages import Lift, Track
@@ -20,10 +21,12 @@ def frame(tmp_path_factory):
     return src.frame(7), truth
 
 
-def debug_images(stage, ctx_frame, outputs):
+def debug_images(stage, ctx_frame, scene):
+    """The stage's fragment and debug images; the fragment is merged into ``scene``."""
     images = {}
-    frag = stage.process(Context(ctx_frame, None, outputs, lambda name, img: images.__setitem__(
-        name, img() if callable(img) else img)))
+    frag = stage.process(Context(ctx_frame, None, scene, debug=lambda name, img: images.__setitem__(
+        name, img() if callable(img) else img), stage=stage.name))
+    merge_fragment(scene, stage, frag)
     return frag, images
 
 
@@ -31,11 +34,14 @@ def test_lift_and_track_debug_images(frame):
     f, truth = frame
     detections = {"objects": [{"cls": o["cls"], "score": 1.0, "box": o["box"], "truncated": o["truncated"]}
                               for o in truth["objects"]], "traffic_lights": [], "signs": []}
-    lifted, images = debug_images(Lift(), f, {"detect": detections})
+    scene = dict(detections)
+    lifted, images = debug_images(Lift(), f, scene)
     assert len(lifted["objects"]) == len(truth["objects"])
+    assert all(o.get("center") is not None for o in scene["objects"])
     assert_golden("objects/bottom_points", images["bottom_points"], tol=1.0)
     assert_golden("objects/bev_lifted", images["bev"], tol=1.0)
-    tracked, images = debug_images(Track(), f, {"detect": detections, "lift": lifted})
+    tracked, images = debug_images(Track(), f, scene)
+    assert len(tracked["objects"]) == len(truth["objects"])
     assert all(o["track_id"] is not None for o in tracked["objects"])
     assert_golden("objects/ids", images["ids"], tol=1.0)
     assert images["bev"].shape[2] == 3

@@ -4,7 +4,8 @@ from dataclasses import dataclass
 import pytest
 
 from twin.errors import InputError
-from twin.runner import Runner, StageError, order_stages
+from twin.plan import order_stages
+from twin.runner import Runner, StageError
 from twin.sources import open_source
 from twin.stage import Stage, StageConfig
 
@@ -19,18 +20,20 @@ class Bright(Stage):
 
     name = "bright"
     Config = BrightConfig
+    provides = ("objects", "objects.cls", "objects.score")
 
     def process(self, ctx):
         ctx.debug("half", ctx.frame.image[::2, ::2])
         score = float(ctx.frame.image.mean()) / 255.0 * self.config.gain
-        return {"objects": [{"cls": "car", "score": round(score, 6)}]}
+        return {"objects": [{"key": 0, "cls": "car", "score": round(score, 6)}]}
 
 
 class Count(Stage):
     """Stateful: numbers the objects it has seen so far (like a tracker's ids)."""
 
     name = "count"
-    requires = ("bright",)
+    consumes = ("objects.score",)
+    provides = ("objects.track_id",)
     stateful = True
     needs_previous = True
 
@@ -39,7 +42,7 @@ class Count(Stage):
         self.seen = 0
 
     def process(self, ctx):
-        objs = [dict(o, track_id=self.seen + k) for k, o in enumerate(ctx.get("objects", []))]
+        objs = [{"key": o["key"], "track_id": self.seen + k} for k, o in enumerate(ctx.get("objects", []))]
         self.seen += len(objs)
         assert (ctx.previous is None) == (ctx.frame.index == 0)
         return {"objects": objs}
@@ -76,6 +79,9 @@ def test_run_writes_frames_fragments_and_timings(source, tmp_path):
     frame = json.loads((out / "frames" / "000004.json").read_text())
     assert frame["stages"] == ["bright", "count"]  # dependency order
     assert frame["objects"][0]["track_id"] == 4
+    assert frame["objects"][0]["cls"] == "car" and "key" not in frame["objects"][0]  # merged, no keys
+    # a fragment holds only its stage's fields, by key
+    assert json.loads((out / "stages/count/000004.json").read_text()) == {"objects": [{"key": 0, "track_id": 4}]}
     assert frame["debug"] == {"bright/half": "debug/bright/half/000004.png"}
     assert (out / "debug/bright/half/000004.png").is_file()
     assert (out / "stages/bright/000004.json").is_file()
@@ -93,7 +99,7 @@ def test_resume_restores_deleted_frames_byte_identical(source, tmp_path):
     (out / "stages" / "count" / "000003.json").unlink()  # recomputed from checkpoint 2
     (out / "frames" / "000004.json").unlink()
     (out / "stages" / "count" / "000004.json").unlink()
-    (out / "state" / "000003.pkl").unlink()  # no checkpoint: the stateful stage replays
+    (out / "state" / "000003.json").unlink()  # no checkpoint: the stateful stage replays
     s = Runner(source, out, [Bright(), Count()]).run(progress=False)
     assert s.reused == 2 and s.computed == 3
     assert frames_bytes(out) == before
@@ -136,15 +142,16 @@ def test_refuses_foreign_folder(source, tmp_path):
 
 
 def test_order_stages_requires():
-    with pytest.raises(InputError, match="requires stage 'bright'"):
+    with pytest.raises(InputError, match="stage 'count' consumes 'objects.score', which no selected stage provides"):
         order_stages([Count()])
 
 
 class Broken(Stage):
     name = "broken"
+    provides = ("objects", "objects.cls", "objects.score")
 
     def process(self, ctx):
-        return {"objects": [{"cls": "spaceship", "score": 0.5}]}
+        return {"objects": [{"key": 0, "cls": "spaceship", "score": 0.5}]}
 
 
 def test_schema_breaking_fragment_is_reported(source, tmp_path):

@@ -20,8 +20,9 @@ import pytest
 from twin.calib import Calibration
 from twin.errors import InputError
 from twin.geometry import Camera, Intrinsics, StereoRig
+from twin.products import StereoResult
 from twin.stages.stereo import (Matcher, Stereo, StereoConfig, compute_disparity, depth_from_disparity,
-                                disparity_colormap, point_cloud, render_bev, stereo_result)
+                                disparity_colormap, point_cloud, render_bev)
 
 from .conftest import data_path
 from .golden import assert_golden
@@ -253,9 +254,12 @@ def test_stage_keeps_its_result_for_later_stages(scene):
     left, right, true_d, _, cal = scene
     f = FrameInput(0, 0.0, cal, load_image=lambda: left, load_right=lambda: right)
     images = {}
-    frag = Stereo().process(Context(f, None, {}, lambda n, im: images.__setitem__(n, im())))
+    ctx = Context(f, None, {}, debug=lambda n, im: images.__setitem__(n, im()), stage="stereo")
+    frag = Stereo().process(ctx)
     assert frag == {}
-    res = stereo_result(Context(f, None, {}, lambda *a: None))
+    assert set(ctx.provided) == {"disparity"}  # no objects: no shape yaw
+    res = ctx.provided["disparity"]
+    assert isinstance(res, StereoResult)
     assert res.disparity.shape == left.shape[:2] and res.depth.dtype == np.float32
     ok = np.isfinite(res.depth)
     np.testing.assert_allclose(res.depth[ok], cal.camera.intrinsics.fx * cal.baseline / res.disparity[ok], rtol=1e-5)
@@ -268,7 +272,9 @@ def test_stage_on_mono_source_does_nothing(scene):
 
     left, _, _, _, cal = scene
     f = FrameInput(0, 0.0, cal, load_image=lambda: left)
-    assert Stereo().process(Context(f, None, {}, lambda *a: None)) == {}
+    ctx = Context(f, None, {}, debug=lambda *a: None)
+    assert Stereo().process(ctx) == {}
+    assert ctx.provided == {}  # no disparity product either
 
 
 def test_stage_needs_a_baseline(scene):
@@ -278,7 +284,7 @@ def test_stage_needs_a_baseline(scene):
     mono_cal = Calibration(cal.camera, None)
     f = FrameInput(0, 0.0, mono_cal, load_image=lambda: left, load_right=lambda: right)
     with pytest.raises(InputError, match="baseline"):
-        Stereo().process(Context(f, None, {}, lambda *a: None))
+        Stereo().process(Context(f, None, {}, debug=lambda *a: None))
 
 
 def test_bad_options_are_input_errors():
@@ -405,7 +411,7 @@ def test_eval_rejects_other_folders(tmp_path):
 # -- golden images -----------------------------------------------------------------------
 
 def test_golden_disparity_and_bev(scene):
-    from twin.stages.depth import fit_rectangle
+    from twin.stages.box_depth import fit_rectangle
 
     left, right, _, _, cal = scene
     est = compute_disparity(left, right)

@@ -8,7 +8,7 @@ import pytest
 from twin.runner import Runner
 from twin.sources import open_source
 from twin.stages import Lift, Stereo, Track
-from twin.stages.depth import near_face_depth, robust_box_depth, sample_box, surface_depth
+from twin.stages.box_depth import near_face_depth, robust_box_depth, sample_box, surface_depth
 from twin.stages.detect import Detect, DetectConfig
 from twin.synth import synthesize
 from twin.viewer.run_folder import read_ply_points
@@ -47,7 +47,8 @@ def test_stereo_near_face_depth_within_three_percent(run):
     for i in range(6):
         pred = json.loads((out / "stages" / "stereo" / f"{i:06d}.json").read_text())["objects"]
         truth = json.loads((data / "truth" / f"{i:06d}.json").read_text())["objects"]
-        for p, t in zip(pred, truth):  # replayed boxes keep their order
+        for p in pred:  # the stage's own fields, by key; replayed boxes keep their order
+            t = truth[p["key"]]
             if t["cls"] == "car" and not t["truncated"] and abs(t["center"][1]) < 4 and t["center"][0] < 30:
                 near_t = t["center"][0] - t["size"][0] / 2
                 errs.append(abs(p["center"][0] - p["size"][0] / 2 - near_t) / near_t)
@@ -78,8 +79,11 @@ def test_stereo_refinement_is_not_taken_in_by_a_nearer_occluder():
     """A far car's box holding a nearer car's roof: the stereo range stays near the car's own."""
     from twin.calib import Calibration
     from twin.geometry import Camera, Intrinsics
-    from twin.stages.lift import SIZE_PRIORS, lift_ground
+    from twin.lifting import lift_ground
+    from twin.objects import Objects
+    from twin.products import StereoResult
     from twin.stages.stereo import StereoConfig, refine_objects
+    from twin.vocab import SIZE_PRIORS
 
     cam = Camera.mounted(Intrinsics(720.0, 715.0, 610.0, 180.0, 1242, 375), 1.65, 0.0, 0.0, 0.0)
     calib = Calibration(cam, baseline=0.54)
@@ -88,6 +92,11 @@ def test_stereo_refinement_is_not_taken_in_by_a_nearer_occluder():
     depth = np.full((375, 1242), mono, np.float32)
     depth[185:, :] = 0.4 * mono  # the occluder: far nearer than the monocular cues allow
     obj = {"cls": "car", "box": dict(zip(("x1", "y1", "x2", "y2"), box[0].tolist())), "size": list(SIZE_PRIORS["car"])}
-    out = refine_objects([obj], depth, calib, StereoConfig())[0]
+    c = StereoConfig()
+    res = StereoResult(np.full_like(depth, np.nan), depth, np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8),
+                       c.scale, c.block_size, c.disparity_sigma, c.box_samples, c.depth_gate, c.depth_gate_floor)
+    rows, _ = refine_objects(Objects.from_rows([obj]), res, calib, c)
+    out = rows[0]
+    assert out["key"] == 0
     near = np.hypot(*out["center"][:2]) - SIZE_PRIORS["car"][0] / 2
     assert near == pytest.approx(mono, rel=0.05)

@@ -13,8 +13,8 @@ from twin import calib as twin_calib
 from twin.geometry import Camera, Intrinsics, rot_z
 from twin.schema import Frame, load_frame
 from twin.synth import Renderer, Scenario, synthesize
-from twin.synth import mesh as M
 from twin.synth import world as W
+from twin.vocab import COCO_KEYPOINTS, DASH_LENGTH, DASH_PERIOD
 
 FRAMES = 40  # 4 s at 10 frames/s: the indicator blinks six times, the braking car brakes
 
@@ -101,7 +101,7 @@ def test_truth_validates_and_matches_calibration(seq):
             assert 0 <= o.box.x1 < o.box.x2 <= 639 and 0 <= o.box.y1 < o.box.y2 <= 359
             assert math.hypot(o.center[0], o.center[1]) <= W.TRUTH_RANGE
             if o.cls == "person":
-                assert [kp.name for kp in o.keypoints] == list(M.COCO)
+                assert [kp.name for kp in o.keypoints] == list(COCO_KEYPOINTS)
 
 
 # ----------------------------------------------------------------------------- geometry
@@ -171,8 +171,8 @@ def test_lane_points_land_on_paint(seq):
                        for o in f.objects):
                     continue  # possibly hidden by a vehicle
                 if lane.style == "dashed":
-                    phase = (s_ego + ds) % W.DASH_PERIOD
-                    if not 0.4 < phase < W.DASH_LENGTH - 0.4:
+                    phase = (s_ego + ds) % DASH_PERIOD
+                    if not 0.4 < phase < DASH_LENGTH - 0.4:
                         continue
                 px = ycc[int(round(p[1])), int(round(p[0]))]
                 assert px[0] > asphalt + 40, (i, lane.id, j, px, asphalt)

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from twin.geometry import Camera, Intrinsics
-from twin.stages.track import TrackConfig, Tracker, box_iou, ego_transform
+from twin.objects import box_iou
+from twin.stages.track import TrackConfig, Tracker, ego_transform
 
 from .test_lift import box_of
 

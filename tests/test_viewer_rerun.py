@@ -11,11 +11,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from twin.viewer import colors
+from twin import palette
 from twin.viewer.rerun_view import RecordingWriter, blueprint, encode_image, record_run, write_recording
 from twin.viewer.run_folder import (MeshLibrary, RunFolder, dash_strips, ego_poses, indicator_lit, lane_strips,
                                     read_glb, write_glb)
 from twin.viewer.screenshots import sample_run
+from twin.vocab import DASH_LENGTH, DASH_PERIOD
 
 FRAMES = 12
 
@@ -101,7 +102,7 @@ def test_lanes_dashed_and_coloured(recording, run_dir):
     f0 = run[0]
     assert len(lanes[0]["LineStrips3D:strips"]) > len(f0.lanes)  # the dashed line is cut into dashes
     cols = {_rgb(c) for c in lanes[0]["LineStrips3D:colors"]}
-    assert colors.LANE_COLORS["white"] in cols and colors.LANE_COLORS["yellow"] in cols
+    assert palette.LANE_COLORS["white"] in cols and palette.LANE_COLORS["yellow"] in cols
     assert "Mesh3D:vertex_positions" in rows["/world/ego/road"][0]
 
 
@@ -140,11 +141,11 @@ def test_lamps_brake_and_blinking(recording, run_dir):
     assert lit and dark
     braking = [i for i in range(FRAMES) if any(o.brake == "on" for o in run[i].objects)]
     for i in braking:
-        assert colors.BRAKE_LIT in {_rgb(c) for c in lamps[i]["Boxes3D:colors"]}
+        assert palette.BRAKE_LIT in {_rgb(c) for c in lamps[i]["Boxes3D:colors"]}
     for i in lit:
-        assert colors.INDICATOR_LIT in {_rgb(c) for c in lamps[i]["Boxes3D:colors"]}
+        assert palette.INDICATOR_LIT in {_rgb(c) for c in lamps[i]["Boxes3D:colors"]}
     for i in dark:
-        assert colors.INDICATOR_LIT not in {_rgb(c) for c in lamps.get(i, {}).get("Boxes3D:colors", [])}
+        assert palette.INDICATOR_LIT not in {_rgb(c) for c in lamps.get(i, {}).get("Boxes3D:colors", [])}
 
 
 def test_traffic_lights_and_signs(recording, run_dir):
@@ -154,8 +155,8 @@ def test_traffic_lights_and_signs(recording, run_dir):
         state = run[i].traffic_lights[0].state
         tl = rows["/world/ego/traffic_lights"][i]
         assert tl["Boxes3D:labels"][0].startswith(f"light {state}")
-        assert _rgb(tl["Boxes3D:colors"][0]) == colors.light_color(state)
-        assert _rgb(rows["/world/ego/traffic_lights/lamp"][i]["Ellipsoids3D:colors"][0]) == colors.light_color(state)
+        assert _rgb(tl["Boxes3D:colors"][0]) == palette.light_color(state)
+        assert _rgb(rows["/world/ego/traffic_lights/lamp"][i]["Ellipsoids3D:colors"][0]) == palette.light_color(state)
         mesh = rows[f"/world/ego/meshes/traffic_light_{state}"][i]["InstancePoses3D:scales"]
         assert mesh[0][0] > 0
     states = {run[i].traffic_lights[0].state for i in range(FRAMES)}
@@ -236,10 +237,10 @@ def test_dashes_stay_on_the_road():
     a = lane_strips(Lane(id=0, points=pts.tolist(), style="dashed", confidence=1), odometer=0.0)
     # the ego moved 1 m forward: the line comes 1 m closer in the ego frame
     b = lane_strips(Lane(id=0, points=(pts - [1.0, 0, 0]).tolist(), style="dashed", confidence=1), odometer=1.0)
-    assert len(a) >= 6
+    assert len(a) == round(60 / DASH_PERIOD)
     assert a[1][0, 0] == pytest.approx(b[1][0, 0] + 1.0, abs=1e-6)
     assert len(dash_strips(pts, 0.0)) == len(a)
-    assert all(s[-1, 0] - s[0, 0] <= 3.0 + 1e-6 for s in a)
+    assert all(s[-1, 0] - s[0, 0] <= DASH_LENGTH + 1e-6 for s in a)
 
 
 def test_glb_reader_matches_trimesh_and_round_trips():

@@ -9,7 +9,7 @@ import time
 import numpy as np
 import pytest
 
-from twin.viewer import colors
+from twin import palette
 from twin.viewer.run_folder import indicator_lit, yaw_quat_wxyz
 from twin.viewer.screenshots import free_port, sample_run
 from twin.viewer.viser_view import HeadlessClient, ViserTwin
@@ -81,7 +81,7 @@ def test_lamps_and_traffic_light_by_state(twin):
         light = twin._tracks["l30"]
         state = f.traffic_lights[0].state
         assert {s for s, n in light.variants.items() if n.handle.visible} == {state}
-        assert tuple(light.glow.handle.color) == colors.light_color(state)
+        assert tuple(light.glow.handle.color) == palette.light_color(state)
     assert twin._tracks["s20"].label.handle.text == "speed limit 50 km/h"
 
 

@@ -24,11 +24,18 @@ def _stages_epilog() -> str:
         return "stages: none installed yet (frames then carry camera and ego motion only)"
     lines = ["stages and their options (set with --set STAGE.OPTION=VALUE):"]
     for name, cls in stages.items():
-        req = f" (requires {', '.join(cls.requires)})" if cls.requires else ""
+        needed = sorted(needed_stages(cls, stages))
+        req = f" (needs {', '.join(needed)})" if needed else ""
         lines.append(f"  {name}{req}: {(cls.__doc__ or '').strip().splitlines()[0] if cls.__doc__ else ''}")
         for f in dataclasses.fields(cls.Config):
             lines.append(f"      {f.name} = {f.default!r}")
     return "\n".join(lines)
+
+
+def needed_stages(cls, registry) -> set[str]:
+    """Names of the registered stages that provide what stage class ``cls`` consumes."""
+    return {name for name, other in registry.items() if other is not cls
+            for item in cls.consumes if item in other.provides}
 
 
 def build_stages(names: str | None, sets: list[str]):
@@ -41,8 +48,8 @@ def build_stages(names: str | None, sets: list[str]):
         if n not in registry:
             raise InputError(f"unknown stage '{n}' (available: {', '.join(registry) or 'none'})")
     i = 0
-    while i < len(wanted):  # add what the selected stages require
-        for r in registry[wanted[i]].requires:
+    while i < len(wanted):  # add the providers of what the selected stages consume
+        for r in sorted(needed_stages(registry[wanted[i]], registry)):
             if r not in wanted:
                 wanted.append(r)
         i += 1

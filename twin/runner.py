@@ -5,7 +5,7 @@ Run folder::
     RUN_DIR/run.json                    configuration, source, per-stage timings
     RUN_DIR/frames/NNNNNN.json          merged scene (twin.schema.Frame), one per frame
     RUN_DIR/stages/STAGE/NNNNNN.json    each stage's fragment of that frame
-    RUN_DIR/state/NNNNNN.pkl            state of stateful stages after the frame (resume)
+    RUN_DIR/state/NNNNNN.json           state of stateful stages after the frame (resume; data, no code)
     RUN_DIR/debug/STAGE/NAME/NNNNNN.png debug images (with debug on)
     RUN_DIR/files/STAGE/NAME/NNNNNN.*   side files for the viewers (e.g. stereo point clouds)
     RUN_DIR/images/NNNNNN.jpg           frames of video sources (image sources are referenced)
@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import pickle
 import shutil
 import time
 import traceback
@@ -36,38 +35,14 @@ from .errors import InputError
 from .io import atomic_write_bytes, atomic_write_text, dumps, write_image, write_json
 from .schema import SCHEMA_VERSION, Frame
 from .sources import Source
-from .stage import Context, FrameInput, Stage
+from .state import decode, encode
+from .plan import merge_fragment, order_stages, providers, scene_document
+from .products import PRODUCTS
+from .stage import Context, FrameInput, MissingProduct, Stage
 
 
 class StageError(Exception):
     """A stage raised on a frame; the message names both."""
-
-
-def order_stages(stages: list[Stage]) -> list[Stage]:
-    """Stages sorted so each comes after those it requires (stable for independent ones)."""
-    by_name = {s.name: s for s in stages}
-    done: list[Stage] = []
-    visiting: set[str] = set()
-
-    def visit(s: Stage) -> None:
-        if s in done:
-            return
-        if s.name in visiting:
-            raise InputError(f"stage dependency cycle through '{s.name}'")
-        visiting.add(s.name)
-        for r in s.requires:
-            if r not in by_name:
-                raise InputError(f"stage '{s.name}' requires stage '{r}', which is not selected")
-            visit(by_name[r])
-        for r in s.after:
-            if r in by_name:
-                visit(by_name[r])
-        visiting.discard(s.name)
-        done.append(s)
-
-    for s in stages:
-        visit(s)
-    return done
 
 
 def frame_name(i: int) -> str:
@@ -86,21 +61,6 @@ def base_frame(f: FrameInput, image: str | None) -> dict:
                    "T_ego_cam": np.round(cam.T_ego_cam, 12).tolist(), "baseline": f.calib.baseline},
         "ego": f.ego or {},
     }
-
-
-def merge(base: dict, fragments: dict[str, dict]) -> Frame:
-    scene = dict(base)
-    listed: dict[str, dict[str, str]] = {"debug": {}, "files": {}}  # merged across stages
-    for frag in fragments.values():
-        for key, value in frag.items():
-            if key in listed:
-                listed[key].update(value)
-            else:
-                scene[key] = value
-    for key, value in listed.items():
-        scene[key] = dict(sorted(value.items()))
-    scene["stages"] = list(fragments)
-    return Frame.model_validate(scene)
 
 
 @dataclass
@@ -133,6 +93,7 @@ class Runner:
         self.source = source
         self.out = Path(out)
         self.stages = order_stages(stages)
+        self._product_owner = {name: s.name for name, s in providers(self.stages).items() if name in PRODUCTS}
         self.debug = debug
         self.force = force
         self.timings = Timings()
@@ -184,11 +145,28 @@ class Runner:
         return self.out / "stages" / stage.name / f"{frame_name(i)}.json"
 
     def _checkpoint(self, i: int) -> Path:
-        return self.out / "state" / f"{frame_name(i)}.pkl"
+        return self.out / "state" / f"{frame_name(i)}.json"
 
     def _load_checkpoint(self, i: int) -> dict:
+        """The encoded states of frame ``i``'s checkpoint by stage ({} where none)."""
         p = self._checkpoint(i)
-        return pickle.loads(p.read_bytes()) if p.is_file() else {}
+        if not p.is_file():
+            return {}
+        try:
+            doc = json.loads(p.read_bytes())
+        except (ValueError, UnicodeDecodeError) as e:
+            raise InputError(f"{p}: not a twin checkpoint ({e}); delete it to recompute") from None
+        if not isinstance(doc, dict):
+            raise InputError(f"{p}: not a twin checkpoint; delete it to recompute")
+        return doc
+
+    def _restore(self, stage: Stage, i: int, encoded) -> None:
+        try:
+            state = decode(encoded, stage.state_types)
+            stage.load_state(state)
+        except (ValueError, TypeError, KeyError, AttributeError) as e:
+            raise InputError(f"{self._checkpoint(i)}: stage '{stage.name}' state does not fit ({e}); "
+                             "delete the file to recompute") from None
 
     def _ensure_state(self, stage: Stage, i: int) -> None:
         """Bring a stateful stage's memory to "after frame i-1"."""
@@ -199,7 +177,7 @@ class Runner:
         else:
             ck = self._load_checkpoint(i - 1)
             if stage.name in ck:
-                stage.load_state(ck[stage.name])
+                self._restore(stage, i - 1, ck[stage.name])
             else:  # no checkpoint: replay the stage from the start
                 stage.load_state(None)
                 self._state_at[stage.name] = -1
@@ -223,12 +201,17 @@ class Runner:
             frag_files[f"{stage.name}/{name}"] = rel.as_posix()
         return sink
 
-    def _run_stage(self, stage: Stage, f: FrameInput, prev: FrameInput | None,
-                   outputs: dict[str, dict]) -> dict:
+    def _run_stage(self, stage: Stage, f: FrameInput, prev: FrameInput | None, scene: dict,
+                   products: dict, sinks: bool = True) -> tuple[dict, dict]:
+        """The stage's fragment of frame ``f`` and the products it handed over; with
+        ``sinks`` False (a product recomputed on resume) debug images and side files are
+        not written again."""
         frag_debug: dict[str, str] = {}
         frag_files: dict[str, str] = {}
-        ctx = Context(f, prev, outputs, self._debug_sink(stage, f.index, frag_debug),
-                      self._file_sink(stage, f.index, frag_files))
+        ctx = Context(f, prev, scene, products, stage=stage.name, providers=self._product_owner)
+        if sinks:
+            ctx.debug = self._debug_sink(stage, f.index, frag_debug)
+            ctx.save = self._file_sink(stage, f.index, frag_files)
         if stage.needs_image and f.load_image is not None:
             f.image  # noqa: B018 - decode outside the stage's timing (it is I/O)
             if stage.needs_right and f.load_right is not None:
@@ -236,8 +219,10 @@ class Runner:
         t0 = time.perf_counter()
         try:
             frag = stage.process(ctx)
-        except InputError:
-            raise
+        except (InputError, MissingProduct) as e:
+            if isinstance(e, InputError):
+                raise
+            raise StageError(str(e)) from None
         except Exception as e:  # noqa: BLE001 - reported with frame and stage, run kept
             atomic_write_text(self.out / "error.log", traceback.format_exc())
             raise StageError(f"stage '{stage.name}' failed on frame {f.index}: {type(e).__name__}: {e} "
@@ -245,12 +230,28 @@ class Runner:
         ms = (time.perf_counter() - t0) * 1e3
         self.timings.add(stage.name, ms)
         self._stage_ms += ms
+        undeclared = sorted(set(ctx.provided) - set(stage.provides))
+        if undeclared:
+            raise StageError(f"stage '{stage.name}' provided {', '.join(undeclared)}, which it does not declare")
         frag = dict(frag)
         if frag_debug:
             frag["debug"] = frag_debug
         if frag_files:
             frag["files"] = frag_files
-        return frag
+        return frag, ctx.provided
+
+    def _recompute(self, i: int, run: set[str]) -> set[str]:
+        """Stages whose fragments of frame ``i`` exist but that must run again because a
+        stage in ``run`` reads a product of theirs (products are not kept on disk)."""
+        again: set[str] = set()
+        for stage in reversed(self.stages):
+            if stage.name not in run and stage.name not in again:
+                continue
+            for name in (*stage.consumes, *stage.uses):
+                owner = self._product_owner.get(name)
+                if owner is not None and owner not in run:
+                    again.add(owner)
+        return again
 
     def _process(self, i: int, advance: set[str] | None = None, write: bool = True) -> bool:
         """Produce frame ``i``; returns whether anything was computed. Stages in ``advance``
@@ -260,47 +261,61 @@ class Runner:
         if write and frame_path.is_file():
             return False
         f = self._frame(i)
-        prev = None
-        outputs: dict[str, dict] = {}
-        computed: dict[str, object] = {}
+        stored: dict[str, dict] = {}
         for stage in self.stages:
             fp = self._fragment_path(stage, i)
-            must_run = advance is not None and stage.name in advance
-            if fp.is_file() and not must_run:
-                outputs[stage.name] = json.loads(fp.read_bytes())
-                continue
-            if advance is not None and not must_run and not fp.is_file():
-                raise StageError(f"cannot resume: fragment of stage '{stage.name}' for frame {i} is missing")
-            if stage.stateful and not must_run:
-                self._ensure_state(stage, i)
-            if stage.needs_previous and prev is None and i > 0:
-                prev = self._frame(i - 1)
-            frag = self._run_stage(stage, f, prev, outputs)
-            outputs[stage.name] = frag
-            if stage.stateful:
-                self._state_at[stage.name] = i
-                computed[stage.name] = stage.state_dict()
-            if write:
-                write_json(fp, frag)
+            if fp.is_file():
+                stored[stage.name] = json.loads(fp.read_bytes())
+        run = {s.name for s in self.stages if s.name not in stored or (advance is not None and s.name in advance)}
+        if advance is not None and run - advance:
+            missing = sorted(run - advance)
+            raise StageError(f"cannot resume: fragment of stage '{missing[0]}' for frame {i} is missing")
+        again = self._recompute(i, run)
+        prev = self._frame(i - 1) if i > 0 and any(
+            s.needs_previous for s in self.stages if s.name in run | again) else None
+        image = f.image_path
+        if write and image is None and f.load_image is not None:  # video: keep the frame for the viewers
+            image = (Path("images") / f"{frame_name(i)}.jpg").as_posix()
+        scene = base_frame(f, image)
+        products: dict = {}
+        computed: dict[str, object] = {}
+        for stage in self.stages:
+            frag = stored.get(stage.name)
+            if stage.name in run or stage.name in again:
+                if stage.stateful and not (advance is not None and stage.name in advance):
+                    self._ensure_state(stage, i)
+                new, provided = self._run_stage(stage, f, prev, scene, products, sinks=stage.name in run and write)
+                products.update(provided)
+                if stage.stateful:
+                    self._state_at[stage.name] = i
+                    try:
+                        computed[stage.name] = encode(stage.state_dict())
+                    except TypeError as e:
+                        raise StageError(f"stage '{stage.name}': {e}") from None
+                if stage.name in run:
+                    frag = new
+                    if write:
+                        write_json(self._fragment_path(stage, i), frag)
+            try:
+                merge_fragment(scene, stage, frag)
+            except ValueError as e:
+                raise StageError(f"frame {i}: {e}") from None
         if computed:
             ck = self._load_checkpoint(i) | computed
-            atomic_write_bytes(self._checkpoint(i), pickle.dumps(ck, protocol=4))
+            atomic_write_text(self._checkpoint(i), json.dumps(ck, separators=(",", ":")))
         if not write:
             return True
-        image = f.image_path
-        if image is None and f.load_image is not None:  # video: keep the frame for the viewers
-            rel = Path("images") / f"{frame_name(i)}.jpg"
-            if not (self.out / rel).is_file():
-                write_image(self.out / rel, f.image)
-            image = rel.as_posix()
+        if f.image_path is None and f.load_image is not None and not (self.out / image).is_file():
+            write_image(self.out / image, f.image)
+        scene["stages"] = [s.name for s in self.stages]
         try:
-            scene = merge(base_frame(f, image), outputs)
+            doc = Frame.model_validate(scene_document(scene))
         except ValidationError as e:
             first = e.errors()[0]
             where = ".".join(str(x) for x in first["loc"])
             raise StageError(f"frame {i}: the stages' output breaks the scene schema at '{where}': "
-                             f"{first['msg']} (stages: {', '.join(outputs)})") from None
-        write_json(frame_path, scene.model_dump(mode="json"))
+                             f"{first['msg']} (stages: {', '.join(scene['stages'])})") from None
+        write_json(frame_path, doc.model_dump(mode="json"))
         self._last = f
         return True
 

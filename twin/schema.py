@@ -26,8 +26,8 @@ ObjectClass = Literal["car", "truck", "bus", "motorcycle", "bicycle", "person",
 MotionState = Literal["parked", "moving", "stopped", "unknown"]
 LightState = Literal["red", "yellow", "green", "off", "unknown"]
 Arrow = Literal["left", "right", "straight", "none", "unknown"]
-Lamp = Literal["on", "off", "unknown"]
-Indicator = Literal["none", "left", "right", "hazard", "unknown"]
+LampState = Literal["on", "off", "unknown"]
+IndicatorState = Literal["none", "left", "right", "hazard", "unknown"]
 LaneColor = Literal["white", "yellow", "unknown"]
 LaneStyle = Literal["solid", "dashed", "double", "unknown"]
 LaneSide = Literal["ego_left", "ego_right", "other", "unknown"]
@@ -38,7 +38,7 @@ class Model(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
-class Intrinsics(Model):
+class IntrinsicsInfo(Model):
     fx: float = Field(description="focal length along u, px")
     fy: float = Field(description="focal length along v, px")
     cx: float = Field(description="principal point u, px")
@@ -48,14 +48,14 @@ class Intrinsics(Model):
     dist: list[float] = Field(default_factory=list, description="OpenCV distortion k1 k2 p1 p2 [k3 ...]")
 
 
-class Camera(Model):
-    intrinsics: Intrinsics
+class CameraInfo(Model):
+    intrinsics: IntrinsicsInfo
     T_ego_cam: list[list[float]] = Field(
         description="4x4 row-major transform from the OpenCV camera frame to the ego frame (m)")
     baseline: float | None = Field(None, description="stereo baseline to the right camera, m; null if mono")
 
 
-class Ego(Model):
+class EgoState(Model):
     speed: float | None = Field(None, description="forward speed, m/s")
     yaw_rate: float | None = Field(None, description="yaw rate about ego z, rad/s, positive turning left")
     source: Literal["gps", "poses", "stereo", "flow", "synthetic", "unknown"] = "unknown"
@@ -88,8 +88,8 @@ class Object(Model):
     velocity: Vec3 | None = Field(None, description="world velocity expressed in the ego frame, m/s")
     speed: float | None = Field(None, ge=0, description="world speed, m/s")
     motion: MotionState = "unknown"
-    brake: Lamp = "unknown"
-    indicator: Indicator = "unknown"
+    brake: LampState = "unknown"
+    indicator: IndicatorState = "unknown"
     confidence: float = Field(1.0, ge=0, le=1, description="confidence of the 3D estimate")
     keypoints: list[Keypoint] = Field(default_factory=list, description="pedestrian pose, COCO order")
 
@@ -140,8 +140,8 @@ class Frame(Model):
     index: int = Field(ge=0, description="frame index in the source")
     timestamp: float = Field(description="time since the first frame, s")
     image: str | None = Field(None, description="path of the camera image, relative to the run folder or absolute")
-    camera: Camera
-    ego: Ego = Field(default_factory=Ego)
+    camera: CameraInfo
+    ego: EgoState = Field(default_factory=EgoState)
     lanes: list[Lane] = Field(default_factory=list)
     objects: list[Object] = Field(default_factory=list)
     traffic_lights: list[TrafficLight] = Field(default_factory=list)

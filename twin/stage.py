@@ -1,12 +1,29 @@
-"""The stage interface: a dataclass config plus a small class over pure functions.
+"""The stage contract: a dataclass config plus a small class over pure functions.
 
-A stage declares what it needs (``requires`` other stages' fragments, the right image,
-the previous frame) and returns its fragment of the frame's scene: a dict whose keys are
-fields of :class:`twin.schema.Frame` (``{"objects": [...]}``). Later stages may replace a
-key an earlier one wrote (lifting refines detection's objects, tracking adds ids).
+A stage **declares** what moves between it and the others, by name:
 
-Stages with memory across frames (trackers) set ``stateful = True`` and implement
-``state_dict`` / ``load_state``; the runner checkpoints that state so runs can resume.
+- ``provides``: scene fields it creates (``"lanes"``, ``"objects"`` for the object rows
+  themselves, ``"objects.center"`` for one field of them) and in-memory products (names
+  of :data:`twin.products.PRODUCTS`: ``"flow"``, ``"disparity"``, ...). Each name has
+  exactly one provider among the selected stages: its owner.
+- ``refines``: fields another stage owns that this one improves (stereo refines
+  ``objects.center``). Refinements are declared, ordered after the owner, and read by
+  every later consumer.
+- ``consumes``: what it cannot work without; the CLI adds the provider when it is not
+  selected, and the runner fails with a line naming both stages where it is missing.
+- ``uses``: what it takes when a selected stage provides it (the stage then runs after it).
+
+The runner orders the stages from these declarations, hands each the scene merged so far
+and the products of the frame (:class:`Context`), and accepts from it only what it
+declared. ``process`` returns the stage's fragment of the frame's scene: top-level fields
+(``{"lanes": [...]}``) and, for the keyed collections ``objects``, ``traffic_lights``
+and ``signs``, rows ``{"key": k, field: value}`` (:func:`twin.objects.rows`); the owner
+of a collection creates its rows, everyone else only adds fields to rows by key.
+Products are handed over with :meth:`Context.provide`.
+
+Stages with memory across frames set ``stateful = True`` and implement ``state_dict`` /
+``load_state``; the runner checkpoints that state as data (:mod:`twin.state`: numbers,
+arrays and the dataclasses listed in ``state_types``, never pickles) so runs can resume.
 """
 
 from __future__ import annotations
@@ -18,6 +35,10 @@ from typing import Any, Callable, ClassVar
 import numpy as np
 
 from .calib import Calibration
+from .objects import Objects
+
+#: scene fields that are lists of keyed rows
+COLLECTIONS = ("objects", "traffic_lights", "signs")
 
 
 @dataclass
@@ -29,54 +50,100 @@ class FrameInput:
     timestamp: float
     calib: Calibration
     image_path: str | None = None
-    ego: dict | None = None  # twin.schema.Ego fields when the source knows its motion
+    ego: dict | None = None  # twin.schema.EgoState fields when the source knows its motion
     load_image: Callable[[], np.ndarray] | None = field(default=None, repr=False)
     load_right: Callable[[], np.ndarray] | None = field(default=None, repr=False)
-    _cache: dict = field(default_factory=dict, repr=False)
+    _images: dict = field(default_factory=dict, repr=False)  # decoded images, nothing else
 
     @property
     def image(self) -> np.ndarray:
         """Left (or only) image, BGR uint8 ``(H, W, 3)``."""
-        if "image" not in self._cache:
+        if "image" not in self._images:
             if self.load_image is None:
                 raise RuntimeError(f"frame {self.index} has no image")
-            self._cache["image"] = self.load_image()
-        return self._cache["image"]
+            self._images["image"] = self.load_image()
+        return self._images["image"]
 
     @property
     def right(self) -> np.ndarray | None:
         """Right image of a rectified stereo pair, or None for mono sources."""
         if self.load_right is None:
             return None
-        if "right" not in self._cache:
-            self._cache["right"] = self.load_right()
-        return self._cache["right"]
+        if "right" not in self._images:
+            self._images["right"] = self.load_right()
+        return self._images["right"]
+
+
+class MissingProduct(Exception):
+    """A stage asked for a declared input that no stage provided on this frame."""
+
+
+def _no_debug(name: str, image: Any) -> None:
+    return None
+
+
+def _no_save(name: str, suffix: str, data: bytes) -> None:
+    return None
 
 
 @dataclass
 class Context:
-    """What a stage sees for one frame."""
+    """What a stage sees for one frame: the frame, the scene merged so far (collections
+    as lists of rows with their ``key``) and the frame's products."""
 
     frame: FrameInput
-    previous: FrameInput | None
-    outputs: dict[str, dict]  # fragments of the stages already run on this frame
+    previous: FrameInput | None = None
+    scene: dict[str, Any] = field(default_factory=dict)
+    products: dict[str, Any] = field(default_factory=dict)
     # debug(name, image): saved when the run has debug on; pass a function returning the
     # image to skip drawing it otherwise
-    debug: Callable[[str, np.ndarray | Callable[[], np.ndarray]], None]
+    debug: Callable[[str, Any], None] = _no_debug
     # save(name, suffix, data): a per-frame side file for the viewers (e.g. a point cloud),
     # listed in the frame's ``files``
-    save: Callable[[str, str, bytes], None] = lambda name, suffix, data: None
+    save: Callable[[str, str, bytes], None] = _no_save
+    stage: str = ""  # who is asking, for error messages
+    providers: dict[str, str] = field(default_factory=dict)  # product -> providing stage
+    provided: dict[str, Any] = field(default_factory=dict)  # products this stage handed over
+
+    def __post_init__(self) -> None:
+        # rows given without keys (tests, tools) are keyed by their index
+        for name in COLLECTIONS:
+            items = self.scene.get(name)
+            if items and any("key" not in x for x in items):
+                self.scene[name] = [dict(x, key=x.get("key", i)) for i, x in enumerate(items)]
 
     @property
     def calib(self) -> Calibration:
         return self.frame.calib
 
     def get(self, key: str, default: Any = None) -> Any:
-        """The latest value of a scene key written by an earlier stage this frame."""
-        for frag in reversed(list(self.outputs.values())):
-            if key in frag:
-                return frag[key]
-        return default
+        """A scene field as merged so far this frame."""
+        return self.scene.get(key, default)
+
+    def table(self, name: str = "objects") -> Objects:
+        """A keyed collection as an :class:`~twin.objects.Objects` table."""
+        return Objects.from_rows(self.scene.get(name) or [],
+                                 default_class={"traffic_lights": "traffic_light", "signs": "sign"}.get(name, "unknown"))
+
+    @property
+    def objects(self) -> Objects:
+        return self.table("objects")
+
+    def product(self, name: str, required: bool = False) -> Any:
+        """A product of this frame (``None`` when it was not made: a mono frame has no
+        disparity, the first frame no flow). ``required``: a missing one is an error that
+        names the stage that should have provided it."""
+        if name in self.products:
+            return self.products[name]
+        if required:
+            who = self.providers.get(name)
+            by = f"stage '{who}' provided none on frame {self.frame.index}" if who else "no selected stage provides it"
+            raise MissingProduct(f"stage '{self.stage}' needs product '{name}', but {by}")
+        return None
+
+    def provide(self, name: str, value: Any) -> None:
+        """Hand a product to the stages that follow."""
+        self.provided[name] = value
 
 
 @dataclass
@@ -87,11 +154,14 @@ class StageConfig:
 class Stage:
     name: ClassVar[str]
     Config: ClassVar[type[StageConfig]] = StageConfig
-    requires: ClassVar[tuple[str, ...]] = ()  # stages that must run first (added when missing)
-    after: ClassVar[tuple[str, ...]] = ()  # stages that run first when they are selected
+    provides: ClassVar[tuple[str, ...]] = ()
+    refines: ClassVar[tuple[str, ...]] = ()
+    consumes: ClassVar[tuple[str, ...]] = ()
+    uses: ClassVar[tuple[str, ...]] = ()
     needs_right: ClassVar[bool] = False
     needs_previous: ClassVar[bool] = False
     stateful: ClassVar[bool] = False
+    state_types: ClassVar[tuple[type, ...]] = ()  # dataclasses its state holds (checkpoints rebuild only these)
 
     def __init__(self, config: StageConfig | None = None) -> None:
         self.config = config if config is not None else self.Config()

@@ -6,6 +6,6 @@ JSON and images only, never stage code.
 - :mod:`.rerun_view` writes a Rerun recording with its blueprint
   (:func:`~.rerun_view.write_recording`), serves it to the web viewer;
 - :mod:`.viser_view` serves the scene in the browser with Viser (:class:`~.viser_view.ViserTwin`);
-- :mod:`.colors` is the palette both use;
+- both take their colours from :mod:`twin.palette`;
 - :mod:`.screenshots` takes screenshots of both in headless Chromium (docs, browser tests).
 """

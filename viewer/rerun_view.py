@@ -46,7 +46,8 @@ from pathlib import Path
 
 import numpy as np
 
-from . import colors
+from twin import palette
+
 from .run_folder import (FOLLOW_EYE, LABEL_LIFT, MESH_FOR_SIGN, MeshLibrary, Odometry, RunFolder,
                          fixture_placement, lamp_cubes, lamp_size, lane_strips, light_label, mat_to_quat_xyzw,
                          mesh_for, object_label, object_placement, object_size, road_surface,
@@ -207,10 +208,10 @@ class RecordingWriter:
         ego = self.meshes.get("car")
         if ego is not None:
             self.rec.log("world/ego/vehicle", rr.Transform3D(translation=EGO_MESH_OFFSET), static=True)
-            self._log_mesh("world/ego/vehicle", ego.tinted(colors.EGO))
+            self._log_mesh("world/ego/vehicle", ego.tinted(palette.EGO))
         else:
             self.rec.log("world/ego/vehicle", rr.Boxes3D(centers=[EGO_MESH_OFFSET[:2] + (0.75,)],
-                                                         half_sizes=[(2.25, 0.9, 0.75)], colors=[colors.EGO],
+                                                         half_sizes=[(2.25, 0.9, 0.75)], colors=[palette.EGO],
                                                          fill_mode="solid"), static=True)
 
     def _log_mesh(self, entity: str, mesh) -> None:
@@ -314,7 +315,7 @@ class RecordingWriter:
     def _lanes(self, frame, odometer: float) -> None:
         strips, cols = [], []
         for lane in frame.lanes:
-            c = colors.lane_color(lane.color)
+            c = palette.lane_color(lane.color)
             for s in lane_strips(lane, odometer):
                 strips.append((s + [0.0, 0.0, 0.03]).astype(np.float32))
                 cols.append(c)
@@ -324,7 +325,7 @@ class RecordingWriter:
         road = road_surface(frame.lanes)
         if road is not None:
             v, f = road
-            self._row("world/ego/road", "Mesh3D", style={"albedo_factor": colors.rgba(colors.ROAD)},
+            self._row("world/ego/road", "Mesh3D", style={"albedo_factor": palette.rgba(palette.ROAD)},
                       vertex_positions=v, triangle_indices=f)
 
     def _objects(self, frame) -> None:
@@ -338,7 +339,7 @@ class RecordingWriter:
         box2d, box2d_cols, box2d_labels = [], [], []
         for cls, objs in sorted(by_cls.items()):
             base = f"world/ego/objects/{cls}"
-            color = colors.class_color(cls)
+            color = palette.class_color(cls)
             mesh_name = mesh_for(objs[0])
             nominal = self.meshes.nominal_size(mesh_name) if mesh_name else None
             has_mesh = mesh_name is not None and self._mesh_entity(
@@ -380,7 +381,7 @@ class RecordingWriter:
                     joints.extend(k.xyz for k in o.keypoints if k.xyz is not None and k.score >= 0.3)
                     bones2d.extend(skeleton_segments(o.keypoints, "uv"))
         if arrow_o:
-            self._row("world/ego/velocity", "Arrows3D", style={"colors": [colors.VELOCITY], "radii": [0.07]},
+            self._row("world/ego/velocity", "Arrows3D", style={"colors": [palette.VELOCITY], "radii": [0.07]},
                       origins=np.array(arrow_o, f32), vectors=np.array(arrow_v, f32))
         if lamps:
             half = np.repeat(np.array(lamp_half, f32)[:, None], 3, axis=1)
@@ -393,13 +394,13 @@ class RecordingWriter:
                       half_sizes=b[:, 2:] / 2, centers=b[:, :2] + b[:, 2:] / 2,
                       colors=np.array(box2d_cols, np.uint8), labels=box2d_labels)
         if bones:
-            self._row("world/ego/skeletons", "LineStrips3D", style={"colors": [colors.SKELETON], "radii": [0.03]},
+            self._row("world/ego/skeletons", "LineStrips3D", style={"colors": [palette.SKELETON], "radii": [0.03]},
                       strips=list(np.array(bones, f32)))
-            self._row("world/ego/skeletons/joints", "Points3D", style={"colors": [colors.SKELETON], "radii": [0.05]},
+            self._row("world/ego/skeletons/joints", "Points3D", style={"colors": [palette.SKELETON], "radii": [0.05]},
                       positions=np.array(joints, f32))
         if bones2d:
             self._row("world/ego/camera/image/skeletons", "LineStrips2D",
-                      style={"colors": [colors.SKELETON], "radii": [1.5]}, strips=list(np.array(bones2d, f32)))
+                      style={"colors": [palette.SKELETON], "radii": [1.5]}, strips=list(np.array(bones2d, f32)))
 
     def _boxes2d(self, entity: str, items, color_of, label_of) -> None:
         boxed = [it for it in items if it.box is not None]
@@ -418,7 +419,7 @@ class RecordingWriter:
                       style={"show_labels": True, "fill_mode": "majorwireframe", "radii": [0.02]},
                       centers=np.array([tl.position for tl in lights], f32),
                       half_sizes=np.array([LIGHT_HOUSING_HALF] * len(lights), f32),
-                      colors=np.array([colors.light_color(tl.state) for tl in lights], np.uint8),
+                      colors=np.array([palette.light_color(tl.state) for tl in lights], np.uint8),
                       labels=[light_label(tl) for tl in lights])
             lit = [tl for tl in lights if tl.state in LIGHT_LAMP_OFFSET]
             if lit:
@@ -426,7 +427,7 @@ class RecordingWriter:
                           centers=np.array([np.add(tl.position, (-0.2, 0.0, LIGHT_LAMP_OFFSET[tl.state]))
                                             for tl in lit], f32),
                           half_sizes=np.array([(0.14, 0.22, 0.22)] * len(lit), f32),
-                          colors=np.array([colors.light_color(tl.state) for tl in lit], np.uint8))
+                          colors=np.array([palette.light_color(tl.state) for tl in lit], np.uint8))
             by_state = defaultdict(list)
             for tl in lights:
                 by_state[tl.state].append(tl)
@@ -435,7 +436,7 @@ class RecordingWriter:
                 if self._mesh_entity(entity, "traffic_light", lambda m, s=state: m.signal(s)):
                     self._poses(entity, [fixture_placement("traffic_light", tl.position) for tl in group])
         self._boxes2d("world/ego/camera/image/traffic_lights", frame.traffic_lights,
-                      lambda t: colors.light_color(t.state), light_label)
+                      lambda t: palette.light_color(t.state), light_label)
 
     def _signs(self, frame) -> None:
         f32 = np.float32
@@ -445,7 +446,7 @@ class RecordingWriter:
                       style={"show_labels": True, "fill_mode": "majorwireframe", "radii": [0.02]},
                       centers=np.array([s.position for s in signs], f32),
                       half_sizes=np.array([SIGN_HALF] * len(signs), f32),
-                      colors=np.array([colors.sign_color(s.kind) for s in signs], np.uint8),
+                      colors=np.array([palette.sign_color(s.kind) for s in signs], np.uint8),
                       labels=[sign_label(s) for s in signs])
             by_kind = defaultdict(list)
             for s in signs:
@@ -455,7 +456,7 @@ class RecordingWriter:
                 entity = f"world/ego/meshes/sign_{kind}"
                 if mesh and self._mesh_entity(entity, mesh):
                     self._poses(entity, [fixture_placement(mesh, s.position) for s in group])
-        self._boxes2d("world/ego/camera/image/signs", frame.signs, lambda s: colors.sign_color(s.kind), sign_label)
+        self._boxes2d("world/ego/camera/image/signs", frame.signs, lambda s: palette.sign_color(s.kind), sign_label)
 
     def _points(self, frame) -> None:
         for name, xyz, rgb in self.run.point_clouds(frame):
@@ -474,7 +475,7 @@ class RecordingWriter:
     def finish(self) -> None:
         self.flush()
         if len(self.path) >= 2:
-            self.rec.log("world/ego_path", self.rr.LineStrips3D([self.path], colors=[colors.EGO_PATH], radii=0.05),
+            self.rec.log("world/ego_path", self.rr.LineStrips3D([self.path], colors=[palette.EGO_PATH], radii=0.05),
                          static=True)
 
 

@@ -23,10 +23,11 @@ from typing import Iterator
 
 import numpy as np
 
+from twin import palette
 from twin.errors import InputError
+from twin.geometry import rot_z
 from twin.schema import Frame, Keypoint, Lane, Object, load_frame
-
-from . import colors
+from twin.vocab import COCO_KEYPOINTS, COCO_SKELETON, DASH_LENGTH, DASH_PERIOD, MOTOR_VEHICLES
 
 FRAME_DIRS = ("frames", "truth")
 
@@ -220,11 +221,6 @@ def yaw_quat_wxyz(yaw: float) -> tuple[float, float, float, float]:
     return (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
 
 
-def rot_z(yaw: float) -> np.ndarray:
-    c, s = math.cos(yaw), math.sin(yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
 def mat_to_quat_xyzw(R: np.ndarray) -> tuple[float, float, float, float]:
     """Unit quaternion of a rotation matrix (Shepperd's method)."""
     m = np.asarray(R, dtype=np.float64)
@@ -257,7 +253,6 @@ FIXTURE_ANCHORS = {"traffic_light": (-0.25, 0.0, 3.85), "stop_sign": (-0.045, 0.
                    "speed_limit_sign": (-0.045, 0.0, 1.825)}
 # lamp-disc colours of the traffic-light mesh (top to bottom) and the state each shows
 _SIGNAL_DISCS = {"red": (235, 20, 20), "yellow": (255, 175, 0), "green": (20, 200, 80)}
-VEHICLES = ("car", "truck", "bus", "motorcycle")
 
 
 def default_mesh_dir() -> Path:
@@ -275,10 +270,10 @@ class MeshData:
     normals: np.ndarray | None = None  # (N, 3) float32
     nominal_size: tuple[float, float, float] = (1.0, 1.0, 1.0)
 
-    def tinted(self, rgb: colors.RGB) -> "MeshData":
+    def tinted(self, rgb: palette.RGB) -> "MeshData":
         """Body panels (the neutral grey of the asset generator) painted ``rgb``."""
         c = self.colors.copy()
-        body = np.all(c[:, :3] == np.array(colors.MESH_BODY_GREY, dtype=np.uint8), axis=1)
+        body = np.all(c[:, :3] == np.array(palette.MESH_BODY_GREY, dtype=np.uint8), axis=1)
         c[body, :3] = rgb
         return MeshData(self.vertices, self.faces, c, self.normals, self.nominal_size)
 
@@ -288,7 +283,7 @@ class MeshData:
         for name, disc in _SIGNAL_DISCS.items():
             sel = np.all(c[:, :3] == np.array(disc, dtype=np.uint8), axis=1)
             if name == state:
-                c[sel, :3] = colors.light_color(name)
+                c[sel, :3] = palette.light_color(name)
             else:
                 c[sel, :3] = (np.array(disc) * 0.18 + 20).astype(np.uint8)
         return MeshData(self.vertices, self.faces, c, self.normals, self.nominal_size)
@@ -553,9 +548,9 @@ def lamps_lit(obj: Object, t: float) -> dict[str, bool]:
             "rear_right": right, "front_right": right}
 
 
-def lamp_cubes(obj: Object, t: float, nominal=None) -> list[tuple[np.ndarray, colors.RGB]]:
+def lamp_cubes(obj: Object, t: float, nominal=None) -> list[tuple[np.ndarray, palette.RGB]]:
     """Lit lamps of a vehicle as (ego-frame centre, colour)."""
-    if obj.cls not in VEHICLES or obj.center is None:
+    if obj.cls not in MOTOR_VEHICLES or obj.center is None:
         return []
     size = object_size(obj, nominal)
     R = rot_z(obj.yaw or 0.0)
@@ -563,7 +558,7 @@ def lamp_cubes(obj: Object, t: float, nominal=None) -> list[tuple[np.ndarray, co
     out = []
     for slot, lit in lamps_lit(obj, t).items():
         if lit:
-            c = colors.BRAKE_LIT if slot.startswith("brake") else colors.INDICATOR_LIT
+            c = palette.BRAKE_LIT if slot.startswith("brake") else palette.INDICATOR_LIT
             out.append((R @ np.array(offs[slot]) + np.asarray(obj.center), c))
     return out
 
@@ -627,8 +622,6 @@ def object_info(obj: Object) -> str:
 
 
 # lanes ---------------------------------------------------------------------------------
-DASH_LENGTH = 3.0  # m of paint
-DASH_GAP = 6.0  # m between dashes
 DOUBLE_OFFSET = 0.12  # m either side of the centre line
 
 
@@ -660,8 +653,7 @@ def dash_strips(points: np.ndarray, station0: float) -> list[np.ndarray]:
     pts, s = _resample(points, 0.5)
     if len(pts) < 2:
         return []
-    period = DASH_LENGTH + DASH_GAP
-    first = math.floor((station0 + s[0]) / period) * period - station0
+    first = math.floor((station0 + s[0]) / DASH_PERIOD) * DASH_PERIOD - station0
     strips = []
     a = first
     while a < s[-1]:
@@ -670,7 +662,7 @@ def dash_strips(points: np.ndarray, station0: float) -> list[np.ndarray]:
         if hi - lo > 0.2:
             ss = np.concatenate([[lo], s[(s > lo) & (s < hi)], [hi]])
             strips.append(np.column_stack([np.interp(ss, s, pts[:, k]) for k in range(3)]))
-        a += period
+        a += DASH_PERIOD
     return strips
 
 
@@ -738,12 +730,6 @@ def road_surface(lanes: list[Lane], margin: float = 0.6, z: float = 0.005,
 
 
 # pedestrians ---------------------------------------------------------------------------
-COCO_KEYPOINTS = ("nose", "left_eye", "right_eye", "left_ear", "right_ear", "left_shoulder",
-                  "right_shoulder", "left_elbow", "right_elbow", "left_wrist", "right_wrist",
-                  "left_hip", "right_hip", "left_knee", "right_knee", "left_ankle", "right_ankle")
-COCO_SKELETON = ((15, 13), (13, 11), (16, 14), (14, 12), (11, 12), (5, 11), (6, 12), (5, 6),
-                 (5, 7), (6, 8), (7, 9), (8, 10), (1, 2), (0, 1), (0, 2), (1, 3), (2, 4),
-                 (3, 5), (4, 6))
 KEYPOINT_ID = {n: i for i, n in enumerate(COCO_KEYPOINTS)}
 
 

@@ -34,7 +34,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from . import colors
+from twin import palette
+from twin.vocab import MOTOR_VEHICLES
+
 from .run_folder import lane_strips, skeleton_segments
 
 # ========================================================================= sample run ==
@@ -169,7 +171,7 @@ def sample_frames(frames: int = 20):
                    "motion": a.motion if sp < 0.05 else "moving",
                    "brake": "unknown" if a.cls in ("person", "cone", "bicycle") else
                    ("on" if a.brake_after is not None and t > a.brake_after else "off"),
-                   "indicator": a.indicator if a.cls in ("car", "truck", "bus", "motorcycle") else "unknown",
+                   "indicator": a.indicator if a.cls in MOTOR_VEHICLES else "unknown",
                    "confidence": 0.8}
             if a.cls == "person":
                 R = np.array([[math.cos(yaw), -math.sin(yaw), 0], [math.sin(yaw), math.cos(yaw), 0], [0, 0, 1]])
@@ -253,7 +255,7 @@ def _fill(img, cam, poly_ego, color, shade=1.0):
     if len(pc) < 3:
         return None
     uv, _ = cam.project(pc)
-    c = tuple(int(min(255, v * shade)) for v in colors.to_bgr(color))
+    c = tuple(int(min(255, v * shade)) for v in palette.to_bgr(color))
     cv2.fillPoly(img, [np.round(uv * 8).astype(np.int32)], c, lineType=cv2.LINE_AA, shift=3)
     return uv
 
@@ -278,18 +280,18 @@ def _render(frame, cam, s_ego):
             a = v / max(1, hv)
             img[v] = (int(235 - 50 * a), int(200 - 20 * a), int(150 + 10 * a))
         else:
-            img[v] = colors.to_bgr(colors.GROUND)
+            img[v] = palette.to_bgr(palette.GROUND)
     lanes = frame.lanes
     left = np.asarray(lanes[0].points)
     right = np.asarray(lanes[-1].points)
     road = np.vstack([left + [0, 0.4, 0], right[::-1] - [0, 0.4, 0]])
-    _fill(img, cam, road, colors.ROAD)
+    _fill(img, cam, road, palette.ROAD)
     for lane in lanes:
         for strip in lane_strips(lane, s_ego):
             for a, b in zip(strip[:-1], strip[1:]):
                 d = np.array([-(b - a)[1], (b - a)[0], 0.0])
                 d = 0.07 * d / (np.linalg.norm(d) or 1)
-                _fill(img, cam, [a + d, b + d, b - d, a - d], colors.lane_color(lane.color))
+                _fill(img, cam, [a + d, b + d, b - d, a - d], palette.lane_color(lane.color))
 
     def project_box(center, size, yaw):
         C, _ = _box_faces(center, size, yaw)
@@ -311,13 +313,13 @@ def _render(frame, cam, s_ego):
         def draw(o=o):
             if o.cls == "person" and o.keypoints:
                 segs = skeleton_segments(o.keypoints, "uv")
-                col = colors.to_bgr(colors.class_color("person"))
+                col = palette.to_bgr(palette.class_color("person"))
                 for a, b in segs:
                     cv2.line(img, tuple(np.round(a).astype(int)), tuple(np.round(b).astype(int)), col, 3, cv2.LINE_AA)
                 return
             _, faces = _box_faces(o.center, o.size, o.yaw)
             cam_pos = cam.t
-            base = colors.class_color(o.cls)
+            base = palette.class_color(o.cls)
             for name, quad in faces.items():
                 normal = np.cross(quad[1] - quad[0], quad[3] - quad[0])
                 if np.dot(normal, cam_pos - quad.mean(axis=0)) <= 0:
@@ -325,7 +327,9 @@ def _render(frame, cam, s_ego):
                 shade = {"top": 1.1, "back": 0.8, "front": 0.8}.get(name, 0.62)
                 _fill(img, cam, quad, base, shade)
             if o.brake == "on":
-                from .run_folder import lamp_offsets, rot_z
+                from twin.geometry import rot_z
+
+                from .run_folder import lamp_offsets
 
                 for slot in ("brake_left", "brake_right"):
                     p = rot_z(o.yaw) @ np.array(lamp_offsets(tuple(o.size))[slot]) + o.center
@@ -344,9 +348,9 @@ def _render(frame, cam, s_ego):
                              [p[0] - 0.1, p[1] - 0.2, p[2] + 0.55], [p[0] - 0.1, p[1] + 0.2, p[2] + 0.55]], (30, 30, 32))
             for dz, st in ((0.37, "red"), (0.0, "yellow"), (-0.37, "green")):
                 uv, ok = cam.project_ego([p[0] - 0.12, p[1], p[2] + dz])
-                c = colors.light_color(st) if st == state else (60, 60, 60)
+                c = palette.light_color(st) if st == state else (60, 60, 60)
                 if ok[0]:
-                    cv2.circle(img, tuple(np.round(uv[0]).astype(int)), 3, colors.to_bgr(c), -1, cv2.LINE_AA)
+                    cv2.circle(img, tuple(np.round(uv[0]).astype(int)), 3, palette.to_bgr(c), -1, cv2.LINE_AA)
         items.append((float(np.hypot(p[0], p[1])), draw))
     for sg in frame.signs:
         p = np.array(sg.position)
@@ -357,7 +361,7 @@ def _render(frame, cam, s_ego):
                              [p[0], p[1] + 0.03, p[2]]], (110, 110, 115))
             _fill(img, cam, [[p[0] - 0.05, p[1] + 0.35, p[2] - 0.35], [p[0] - 0.05, p[1] - 0.35, p[2] - 0.35],
                              [p[0] - 0.05, p[1] - 0.35, p[2] + 0.35], [p[0] - 0.05, p[1] + 0.35, p[2] + 0.35]],
-                  colors.sign_color(kind))
+                  palette.sign_color(kind))
         items.append((float(np.hypot(p[0], p[1])), draw))
     for _, draw in sorted(items, key=lambda it: -it[0]):
         draw()
@@ -377,10 +381,10 @@ def _bev(frame, s_ego, scale: float = 4.0) -> np.ndarray:
     for lane in frame.lanes:
         for strip in lane_strips(lane, s_ego):
             cv2.polylines(img, [np.round(px(strip) * 8).astype(np.int32)], False,
-                          colors.to_bgr(colors.lane_color(lane.color)), 2, cv2.LINE_AA, shift=3)
+                          palette.to_bgr(palette.lane_color(lane.color)), 2, cv2.LINE_AA, shift=3)
     for o in frame.objects:
         C = box_corners(o.center, o.size, o.yaw)[[0, 4, 6, 2]]
-        cv2.fillPoly(img, [np.round(px(C) * 8).astype(np.int32)], colors.to_bgr(colors.class_color(o.cls)),
+        cv2.fillPoly(img, [np.round(px(C) * 8).astype(np.int32)], palette.to_bgr(palette.class_color(o.cls)),
                      cv2.LINE_AA, shift=3)
     return img
 

@@ -25,7 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
-from . import colors
+from twin import palette
+from twin.vocab import MOTOR_VEHICLES
+
 from .run_folder import (FOLLOW_EYE, LABEL_LIFT, LAMP_SLOTS, MESH_FOR_CLASS, MESH_FOR_SIGN, EgoPose, MeshLibrary,
                          RunFolder, ego_poses, fixture_placement, lamp_offsets, lamp_size, lamps_lit, lane_strips,
                          light_label, mat_to_quat_xyzw, object_info, object_label, object_size,
@@ -150,14 +152,14 @@ class ViserTwin:
         # shadows cost a lot in software WebGL and add little to a road scene
         sc.configure_default_lights(enabled=True, cast_shadow=False)
         sc.add_grid("/ground", width=2000.0, height=2000.0, plane="xy", cell_size=5.0, section_size=25.0,
-                    cell_color=(205, 210, 200), section_color=(170, 178, 165), plane_color=colors.GROUND,
+                    cell_color=(205, 210, 200), section_color=(170, 178, 165), plane_color=palette.GROUND,
                     plane_opacity=0.35, fade_distance=250.0, position=(0.0, 0.0, -0.02))
         self.ego = _Node(sc.add_frame("/ego", show_axes=False))
-        glb = self._glb_for("car", tint=colors.EGO)
+        glb = self._glb_for("car", tint=palette.EGO)
         if glb is not None:
             sc.add_glb("/ego/vehicle", glb, position=EGO_MESH_OFFSET)
         else:
-            sc.add_box("/ego/vehicle", color=colors.EGO, dimensions=(4.5, 1.8, 1.5),
+            sc.add_box("/ego/vehicle", color=palette.EGO, dimensions=(4.5, 1.8, 1.5),
                        position=(EGO_MESH_OFFSET[0], 0.0, 0.75))
         self.groups = {name: _Node(sc.add_frame(f"/ego/{name}", show_axes=False))
                        for name in ("road", "lanes", "objects", "velocity", "skeletons", "lights", "signs", "points")}
@@ -367,7 +369,7 @@ class ViserTwin:
             node = self._batched.get(name)
             if node is None:
                 node = self._batched[name] = _Node(self.scene.add_mesh_simple(
-                    f"/ego/{parent}/{color_name}", v, f, color=colors.lane_color(color_name), flat_shading=True,
+                    f"/ego/{parent}/{color_name}", v, f, color=palette.lane_color(color_name), flat_shading=True,
                     side="double", cast_shadow=False, receive_shadow=False))
                 node.sent["v"] = v
                 self.updates += 1
@@ -391,7 +393,7 @@ class ViserTwin:
         node = self._batched.get("road")
         if node is None:
             self._batched["road"] = _Node(self.scene.add_mesh_simple(
-                "/ego/road/surface", v, f, color=colors.ROAD, side="double", cast_shadow=False,
+                "/ego/road/surface", v, f, color=palette.ROAD, side="double", cast_shadow=False,
                 receive_shadow=True), {"v": v})
             self.updates += 1
         elif not (node.sent["v"].shape == v.shape and np.allclose(node.sent["v"], v, atol=1e-3)):
@@ -435,11 +437,11 @@ class ViserTwin:
                 glb = self._glb_for("traffic_light", signal=state)
                 if glb is not None:
                     t.variants[state] = _Node(self.scene.add_glb(f"{name}/{state}", glb, visible=False))
-            t.glow = _Node(self.scene.add_icosphere(f"{name}/glow", radius=0.2, color=colors.LIGHT_COLORS["red"],
+            t.glow = _Node(self.scene.add_icosphere(f"{name}/glow", radius=0.2, color=palette.LIGHT_COLORS["red"],
                                                     cast_shadow=False))
             if not t.variants:
                 t.body = _Node(self.scene.add_box(f"{name}/body", dimensions=(0.32, 0.42, 1.1),
-                                                  color=colors.LIGHT_COLORS["off"]))
+                                                  color=palette.LIGHT_COLORS["off"]))
         elif kind.startswith("sign:"):
             sign_kind = kind.split(":", 1)[1]
             glb = self._glb_for(MESH_FOR_SIGN[sign_kind]) if sign_kind in MESH_FOR_SIGN else None
@@ -447,19 +449,19 @@ class ViserTwin:
                 t.body = _Node(self.scene.add_glb(f"{name}/body", glb))
             else:
                 t.body = _Node(self.scene.add_box(f"{name}/body", dimensions=(0.06, 0.7, 0.7),
-                                                  color=colors.sign_color(sign_kind)))
+                                                  color=palette.sign_color(sign_kind)))
         else:
             mesh = MESH_FOR_CLASS.get(kind)
-            glb = self._glb_for(mesh, tint=colors.class_color(kind)) if mesh else None
+            glb = self._glb_for(mesh, tint=palette.class_color(kind)) if mesh else None
             if glb is not None:
                 t.body = _Node(self.scene.add_glb(f"{name}/body", glb))
             else:
                 t.body = _Node(self.scene.add_box(f"{name}/body", dimensions=(1.0, 1.0, 1.0),
-                                                  color=colors.class_color(kind)))
-            if kind in ("car", "truck", "bus", "motorcycle"):
+                                                  color=palette.class_color(kind)))
+            if kind in MOTOR_VEHICLES:
                 s = lamp_size(kind)
                 for slot in LAMP_SLOTS:
-                    col = colors.BRAKE_LIT if slot.startswith("brake") else colors.INDICATOR_LIT
+                    col = palette.BRAKE_LIT if slot.startswith("brake") else palette.INDICATOR_LIT
                     t.lamps[slot] = _Node(self.scene.add_box(f"{name}/lamp_{slot}", dimensions=(s, s, s), color=col,
                                                              visible=False, cast_shadow=False))
         if t.body is not None:
@@ -497,7 +499,7 @@ class ViserTwin:
             self._set(t.frame, "visible", True)
             self._set(t.frame, "position", o.center)
             self._set(t.frame, "wxyz", yaw_quat_wxyz(o.yaw or 0.0), 1e-4)
-            if nominal is not None and self._glb_for(mesh, tint=colors.class_color(o.cls)) is not None:
+            if nominal is not None and self._glb_for(mesh, tint=palette.class_color(o.cls)) is not None:
                 self._set(t.body, "position", (0.0, 0.0, -H / 2))
                 self._set(t.body, "scale", (L / nominal[0], W / nominal[1], H / nominal[2]), 1e-3)
             else:
@@ -514,10 +516,10 @@ class ViserTwin:
             a = velocity_arrow(o)
             if a is not None:
                 arrows.append((a[0], a[0] + a[1]))
-        self._batch_lines("velocity", "arrows", np.array(arrows, np.float32).reshape(-1, 2, 3), colors.VELOCITY)
+        self._batch_lines("velocity", "arrows", np.array(arrows, np.float32).reshape(-1, 2, 3), palette.VELOCITY)
         self._batch_lines("skeletons", "lines",
                           np.concatenate(bones).astype(np.float32) if bones else np.zeros((0, 2, 3), np.float32),
-                          colors.SKELETON)
+                          palette.SKELETON)
 
     def _lights(self, frame, seen: set[str]) -> None:
         for j, tl in enumerate(frame.traffic_lights):
@@ -540,7 +542,7 @@ class ViserTwin:
             self._set(t.glow, "visible", dz is not None)
             if dz is not None:
                 self._set(t.glow, "position", (-0.2, 0.0, dz))
-                self._set(t.glow, "color", colors.light_color(tl.state))
+                self._set(t.glow, "color", palette.light_color(tl.state))
             self._set(t.label, "position", (0.0, 0.0, 0.9))
             self._set(t.label, "text", light_label(tl))
 

@@ -41,9 +41,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from stages.detectors.nanodet import COCO80, NanoDet, box_iou  # noqa: E402
+from stages.detectors.nanodet import VEHICLE_GROUP, NanoDet, box_iou  # noqa: E402
 
-VEHICLE_IDS = np.array([COCO80.index(n) for n in ("car", "bus", "truck")])
+VEHICLE_IDS = np.array(VEHICLE_GROUP)
 MIN_HEIGHT = 25.0
 MAX_OCCLUSION = 1
 IOU_MATCH = 0.5

@@ -18,7 +18,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .nanodet import COCO80, open_checked
+from twin.vocab import COCO80
+
+from .nanodet import open_checked
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "assets" / "models" / "centernet-mbv3.onnx"
 

@@ -13,7 +13,7 @@ Convention:
     - :func:`decode` returns boxes in the ``size x size`` network-input
       pixels; :meth:`NanoDet.detect` returns them in full-image pixels.
     - Scores are ``N`` ``float32`` in ``[0, 1]``; class ids are ``N``
-      ``int64`` indices into :data:`COCO80` (0 = person, 2 = car, ...).
+      ``int64`` indices into :data:`twin.vocab.COCO80` (0 = person, 2 = car, ...).
     - Tiles are ``(x0, y0, side)`` integer squares in full-image pixels.
 """
 from __future__ import annotations
@@ -27,8 +27,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from twin.vocab import COCO80, VEHICLES
+
 __all__ = [
-    "COCO80",
     "DEFAULT_MODEL",
     "MEAN_BGR",
     "STD_BGR",
@@ -52,24 +53,8 @@ STRIDES = (8, 16, 32)
 NUM_CLASSES = 80
 REG_BINS = 11  # GFL distribution bins per box side (reg_max = 10)
 
-#: The 80 COCO class names in the network's output order.
-COCO80: tuple[str, ...] = (
-    "person", "bicycle", "car", "motorcycle", "airplane", "bus", "train", "truck",
-    "boat", "traffic light", "fire hydrant", "stop sign", "parking meter", "bench",
-    "bird", "cat", "dog", "horse", "sheep", "cow", "elephant", "bear", "zebra",
-    "giraffe", "backpack", "umbrella", "handbag", "tie", "suitcase", "frisbee",
-    "skis", "snowboard", "sports ball", "kite", "baseball bat", "baseball glove",
-    "skateboard", "surfboard", "tennis racket", "bottle", "wine glass", "cup",
-    "fork", "knife", "spoon", "bowl", "banana", "apple", "sandwich", "orange",
-    "broccoli", "carrot", "hot dog", "pizza", "donut", "cake", "chair", "couch",
-    "potted plant", "bed", "dining table", "toilet", "tv", "laptop", "mouse",
-    "remote", "keyboard", "cell phone", "microwave", "oven", "toaster", "sink",
-    "refrigerator", "book", "clock", "vase", "scissors", "teddy bear",
-    "hair drier", "toothbrush",
-)
-
-#: COCO ids of car, bus, truck: merged by :class:`NanoDet`'s NMS by default.
-VEHICLE_GROUP: tuple[int, ...] = (2, 5, 7)
+#: COCO ids of car, bus, truck (2, 5, 7): merged by :class:`NanoDet`'s NMS by default.
+VEHICLE_GROUP: tuple[int, ...] = tuple(sorted(COCO80.index(name) for name in VEHICLES))
 
 _EMPTY = (
     np.zeros((0, 4), np.float32),

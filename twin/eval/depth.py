@@ -47,11 +47,12 @@ from typing import Callable
 import numpy as np
 
 from ..errors import InputError
+from ..vocab import ROAD_CLASSES
+from .layouts import detect_layout
 
 HELP = ("object depth per box: robust stereo box depth (KITTI 2015) or monocular ground-plane "
         "range vs LiDAR (KITTI raw)")
 
-ROAD_CLASSES = ("car", "truck", "bus", "motorcycle", "bicycle", "person")
 KITTI2015_FOCAL, KITTI2015_BASELINE = 721.5377, 0.54  # colour cameras; cancels in the metrics
 
 
@@ -95,7 +96,7 @@ def detector_boxes(score_threshold: float = 0.35) -> BoxSource:
     def boxes(name: str, image: np.ndarray) -> list[Box]:
         d = det.detect(image)
         return [Box(c, tuple(float(x) for x in b), float(s))
-                for b, s, c in zip(d.boxes.tolist(), d.scores.tolist(), d.classes)]
+                for b, s, c in zip(d.xyxy.tolist(), d.score.tolist(), d.cls.tolist())]
 
     return boxes
 
@@ -199,7 +200,7 @@ def lidar_depth_image(scan: np.ndarray, proj: np.ndarray, shape: tuple[int, int]
 def box_truth(truth: np.ndarray, box, min_pixels: int) -> tuple[float, float]:
     """Median ground-truth depth inside the box and its spread (interquartile range over
     the median); NaNs with fewer than ``min_pixels`` known pixels."""
-    from twin.stages.depth import box_pixel_range
+    from twin.stages.box_depth import box_pixel_range
 
     r = box_pixel_range(box, truth.shape)
     if r is None:
@@ -253,22 +254,6 @@ def summarise(records: list[dict], variants: dict[str, str]) -> dict:
 
 # -- layouts -------------------------------------------------------------------------------
 
-def detect_layout(path: Path) -> tuple[str, Path]:
-    from .stereo import kitti2015_root
-
-    path = Path(path)
-    if not path.is_dir():
-        raise InputError(f"no such folder: {path}")
-    if (root := kitti2015_root(path)) is not None:
-        return "kitti2015", root
-    if path.name == "data" and path.parent.name == "image_02":
-        path = path.parent.parent
-    if (path / "image_02" / "data").is_dir() and (path / "velodyne_points" / "data").is_dir():
-        return "kitti-raw", path
-    raise InputError(f"{path}: neither a KITTI 2015 stereo folder (image_2/ image_3/ disp_occ_0/) nor a "
-                     "KITTI raw drive with image_02/data and velodyne_points/data")
-
-
 def _read(path: Path) -> np.ndarray:
     import cv2
 
@@ -284,7 +269,7 @@ def evaluate_stereo_boxes(pairs, boxes_for: BoxSource, classes: set[str], stereo
                           used: list | None = None, skipped: dict | None = None) -> list[dict]:
     """Records of every box with enough ground truth: robust / centre / median stereo depth.
     ``pairs``: ``(name, left, right, truth disparity)`` arrays."""
-    from twin.stages.depth import center_depth, median_box_depth, robust_box_depth, surface_depth
+    from twin.stages.box_depth import center_depth, median_box_depth, robust_box_depth, surface_depth
     from twin.stages.stereo import Matcher, depth_from_disparity
 
     from .stereo import _config
@@ -337,7 +322,7 @@ def evaluate_kitti2015(root: Path, args: argparse.Namespace, boxes_for: BoxSourc
 
 def evaluate_kitti_raw(root: Path, args: argparse.Namespace, boxes_for: BoxSource, used: list) -> dict:
     from twin.calib import load as load_calib
-    from twin.stages.lift import SIZE_PRIORS, height_sigmas, lift_ground
+    from twin.lifting import height_sigmas, lift_ground, size_priors
 
     proj, cal_file = velodyne_projection(root.parent)
     images = sorted((root / "image_02" / "data").glob("*.png"))
@@ -367,7 +352,7 @@ def evaluate_kitti_raw(root: Path, args: argparse.Namespace, boxes_for: BoxSourc
             continue
         arr = np.array([b.box for b in bxs])
         # the lifting stage's near-face depth: ground plane and class height, fused
-        lifted = lift_ground(camera, arr, np.array([SIZE_PRIORS.get(b.cls, SIZE_PRIORS["other"]) for b in bxs]),
+        lifted = lift_ground(camera, arr, size_priors([b.cls for b in bxs]),
                              arr[:, 3] >= h - 2, height_sigma=height_sigmas([b.cls for b in bxs]))
         z = lifted["near_depth"]
         ok = np.isfinite(z) & (z > 0)
@@ -397,7 +382,7 @@ def _classes(args: argparse.Namespace) -> set[str]:
 
 
 def run(args: argparse.Namespace) -> dict:
-    layout, root = detect_layout(Path(args.data_dir))
+    layout, root = detect_layout(Path(args.data_dir), ("kitti2015", "kitti-raw"))
     if args.limit is not None and args.limit < 1:
         raise InputError("--limit must be at least 1")
     if not 0 < args.keep <= 1:

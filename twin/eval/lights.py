@@ -4,7 +4,7 @@ synthetic sequence.
 
 **Crops** (``traffic-lights``): ``DATA_DIR/{red,yellow,green}/*.{jpg,png}``, one light per
 image, the folder naming the lit lamp's colour. Each crop goes through the traffic-light
-stage's single-crop classifier (:func:`twin.stages.lights.classify_crop`: lamp position
+stage's single-crop classifier (:func:`twin.stages.traffic_lights.classify_crop`: lamp position
 confirmed by hue, no temporal smoothing). Metrics: ``accuracy``, ``recall_red``,
 ``recall_yellow``, ``recall_green``, ``red_as_green`` (red lights called green: the
 dangerous mistake, a count), ``unknown`` (crops read as showing no lit lamp, counted as
@@ -21,7 +21,7 @@ the sequence and the object (``--warmup``; a vehicle's starts when it is first c
 i.e. its lamps first in view):
 
 - vehicles (car, truck, bus) whose box is not truncated, at least ``--min-height`` px
-  tall, with both lamp regions (:data:`twin.stages.lamps.REGIONS`) at least 75 %
+  tall, with both lamp regions (:data:`twin.stages.lamp_signals.REGIONS`) at least 75 %
   uncovered by nearer truth boxes (the lamps must be visible):
   ``brake_accuracy`` (on/off), ``indicator_accuracy`` (none/left/right/hazard);
 - traffic lights at least 8 px tall and not cut by the image border (the cut part may
@@ -36,6 +36,7 @@ import argparse
 from pathlib import Path
 
 from twin.errors import InputError
+from twin.vocab import VEHICLES
 
 HELP = ("traffic-light colour on labelled crops (traffic-lights DATA_DIR: red/ yellow/ green/), or brake, "
         "indicator and traffic-light states on a synthetic sequence (lights --synth-seed S)")
@@ -60,10 +61,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def _configs(sets: list[str]) -> dict:
     from twin.stage import make_config
-    from twin.stages.lamps import BrakeConfig, IndicatorConfig
-    from twin.stages.lights import LightsConfig
+    from twin.stages.brake import BrakeConfig
+    from twin.stages.indicator import IndicatorConfig
+    from twin.stages.traffic_lights import TrafficLightsConfig
 
-    classes = {"traffic_lights": LightsConfig, "brake": BrakeConfig, "indicator": IndicatorConfig}
+    classes = {"traffic_lights": TrafficLightsConfig, "brake": BrakeConfig, "indicator": IndicatorConfig}
     values: dict[str, dict[str, str]] = {k: {} for k in classes}
     for item in sets:
         if "=" not in item:
@@ -121,7 +123,7 @@ def evaluate_crops(root: Path, sets: list[str], limit: int | None = None) -> dic
     import time
 
     from twin.sources import read_image
-    from twin.stages.lights import classify_crop
+    from twin.stages.traffic_lights import classify_crop
 
     cfg = _configs(sets)["traffic_lights"]
     items = list_crops(root, limit)
@@ -169,13 +171,13 @@ def vehicle_targets(frame: dict, min_height: float) -> dict[int, dict]:
     regions at least 75 % uncovered by nearer truth boxes."""
     import math
 
-    from twin.stages.lamps import REGIONS
+    from twin.stages.lamp_signals import REGIONS
 
     vehicles = {}
     objs = [o for o in frame["objects"] if o.get("box")]
     rng = {id(o): math.hypot(*o["center"][:2]) if o.get("center") else 1e9 for o in objs}
     for o in objs:
-        if o["cls"] not in ("car", "truck", "bus") or o.get("truncated"):
+        if o["cls"] not in VEHICLES or o.get("truncated"):
             continue
         b = _box(o["box"])
         if b[3] - b[1] < min_height:
@@ -192,14 +194,17 @@ def evaluate_synthetic(folder: Path, sets: list[str], warmup: float = 1.0, min_h
     import time
 
     from twin.sources import open_source
+    from twin.plan import merge_fragment
     from twin.stage import Context
-    from twin.stages.lamps import Brake, Indicator
-    from twin.stages.lights import Lights
+    from twin.stages.brake import Brake
+    from twin.stages.indicator import Indicator
+    from twin.stages.traffic_lights import TrafficLights
 
     cfgs = _configs(sets)
     src = open_source(folder)
     truth_dir = folder / "truth"
-    lights, brake, indicator = Lights(cfgs["traffic_lights"]), Brake(cfgs["brake"]), Indicator(cfgs["indicator"])
+    lights = TrafficLights(cfgs["traffic_lights"])
+    brake, indicator = Brake(cfgs["brake"]), Indicator(cfgs["indicator"])
     first_seen: dict[tuple[str, int], float] = {}
     counts = {"brake": [0, 0], "indicator": [0, 0], "light": [0, 0]}
     ms = {"traffic_lights": [0.0, 0], "brake": [0.0, 0], "indicator": [0.0, 0]}
@@ -212,16 +217,17 @@ def evaluate_synthetic(folder: Path, sets: list[str], warmup: float = 1.0, min_h
                     "truncated": o["truncated"], "center": o["center"], "yaw": o["yaw"]}
                    for o in truth["objects"] if o.get("box")]
         detected_lights = [{"score": 1.0, "box": x["box"]} for x in truth["traffic_lights"] if x.get("box")]
-        outputs: dict[str, dict] = {"detect": {"traffic_lights": detected_lights}, "track": {"objects": objects}}
+        # the truth stands in for detection and tracking
+        scene = Context(frame, None, {"objects": objects, "traffic_lights": detected_lights}).scene
         H, W = frame.image.shape[:2]  # decoded before the stages are timed
         for stage in (lights, brake, indicator):
-            ctx = Context(frame, None, outputs, lambda name, image: None)
+            ctx = Context(frame, None, scene)
             t0 = time.perf_counter()
-            outputs[stage.name] = stage.process(ctx)
+            frag = stage.process(ctx)
             dt = time.perf_counter() - t0
-            n = len(outputs[stage.name].get("traffic_lights" if stage is lights else "objects", []))
+            merge_fragment(scene, stage, frag)
             ms[stage.name][0] += dt
-            ms[stage.name][1] += n
+            ms[stage.name][1] += len(frag.get("traffic_lights" if stage is lights else "objects", []))
         targets = vehicle_targets(truth, min_height)
         for tid in targets:  # a vehicle's warm-up starts when its lamps are first in view
             first_seen.setdefault(("obj", tid), t)
@@ -229,7 +235,7 @@ def evaluate_synthetic(folder: Path, sets: list[str], warmup: float = 1.0, min_h
             first_seen.setdefault(("light", x["track_id"]), t)
         if t < warmup - 1e-6:
             continue
-        pred = {o["track_id"]: o for o in outputs["indicator"]["objects"]}
+        pred = {o["track_id"]: o for o in scene["objects"]}
         for tid, o in targets.items():
             if t - first_seen[("obj", tid)] < warmup - 1e-6:
                 continue
@@ -241,7 +247,7 @@ def evaluate_synthetic(folder: Path, sets: list[str], warmup: float = 1.0, min_h
             row[p.get("indicator", "unknown")] = row.get(p.get("indicator", "unknown"), 0) + 1
         # traffic lights: the stage keeps the detections' order
         boxed = [x for x in truth["traffic_lights"] if x.get("box")]
-        for x, p in zip(boxed, outputs["traffic_lights"]["traffic_lights"]):
+        for x, p in zip(boxed, scene["traffic_lights"]):
             b = x["box"]
             cut = b["x1"] <= 1 or b["y1"] <= 1 or b["x2"] >= W - 2 or b["y2"] >= H - 2
             if b["y2"] - b["y1"] < 8 or cut or t - first_seen[("light", x["track_id"])] < warmup - 1e-6:

@@ -227,7 +227,8 @@ def run_kitti(args: argparse.Namespace) -> dict:
         for frame, tfrag in zip(frames, track_frags):
             t = frame["index"]
             objs = [o for o in frame["objects"] if o.get("track_id") is not None]
-            tobjs = [o for o in tfrag.get("objects", []) if o.get("track_id") is not None]
+            # the tracker's own state: its fragment's rows, by key (= index in the frame's objects)
+            tobjs = [frame["objects"][r["key"]] | r for r in tfrag.get("objects", []) if r.get("track_id") is not None]
             for lb in labels.get(t, []):
                 if lb.kind not in ("Car", "Van") or np.hypot(lb.location[0], lb.location[2]) > args.max_range:
                     continue

@@ -19,8 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
+from twin.objects import box_iou, boxes_of
+from twin.vocab import VEHICLES
+
 HELP = "car recall/precision and lifted range error on the KITTI object layout"
-VEHICLE = {"car", "truck", "bus"}
 RANGE_BINS = ((0.0, 20.0), (20.0, 40.0))
 
 
@@ -35,12 +37,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
-def iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    from twin.stages.track import box_iou
-
-    return box_iou(np.asarray(a, float).reshape(-1, 4), np.asarray(b, float).reshape(-1, 4))
-
-
 def match_frame(det_boxes: np.ndarray, det_scores: np.ndarray, labels: list, min_height: float = 25.0,
                 max_occlusion: int = 1, iou: float = 0.5) -> dict:
     """Greedy matching of one frame's vehicle detections to KITTI labels."""
@@ -49,8 +45,8 @@ def match_frame(det_boxes: np.ndarray, det_scores: np.ndarray, labels: list, min
     ignored = [lb for lb in cars if lb not in valid] + [lb for lb in labels if lb.kind in ("Truck", "Tram", "Misc")]
     dontcare = np.array([lb.box for lb in labels if lb.kind == "DontCare"]).reshape(-1, 4)
     order = np.argsort(-det_scores, kind="stable")
-    iou_v = iou_matrix(det_boxes, [lb.box for lb in valid])
-    iou_i = iou_matrix(det_boxes, [lb.box for lb in ignored])
+    iou_v = box_iou(det_boxes, [lb.box for lb in valid])
+    iou_i = box_iou(det_boxes, [lb.box for lb in ignored])
     taken = np.zeros(len(valid), bool)
     matches, fp = [], 0
     for d in order:
@@ -125,8 +121,8 @@ def run(args: argparse.Namespace) -> dict:
     for i, frame in enumerate(frames):
         stem = Path(source.left[i]).stem
         labels = read_object_labels(labels_dir / f"{stem}.txt")
-        objs = [o for o in frame["objects"] if o["cls"] in VEHICLE]
-        boxes = np.array([[o["box"][k] for k in ("x1", "y1", "x2", "y2")] for o in objs]).reshape(-1, 4)
+        objs = [o for o in frame["objects"] if o["cls"] in VEHICLES]
+        boxes = boxes_of(objs)
         scores = np.array([o["score"] for o in objs])
         m = match_frame(boxes, scores, labels)
         tp, fp, gt = tp + len(m["matches"]), fp + m["fp"], gt + m["gt"]

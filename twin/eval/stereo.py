@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
+from .layouts import detect_layout
 
 HELP = "stereo disparity accuracy on KITTI 2015 (d1_all, epe, density) or Middlebury 2014 (bad2, epe)"
 
@@ -147,29 +148,6 @@ def middlebury_metrics(estimate: np.ndarray, truth: np.ndarray, nonocc: np.ndarr
 
 # -- layouts -------------------------------------------------------------------------------
 
-def kitti2015_root(path: Path) -> Path | None:
-    """The KITTI 2015 folder (``image_2/``, ``image_3/``, ``disp_occ_0/``) at or under ``path``."""
-    for p in (path, path / "training"):
-        if all((p / s).is_dir() for s in ("image_2", "image_3", "disp_occ_0")):
-            return p
-    return None
-
-
-def detect_layout(path: Path) -> tuple[str, Path]:
-    """``("kitti2015", folder)`` or ``("middlebury", folder)``."""
-    path = Path(path)
-    if not path.is_dir():
-        raise InputError(f"no such folder: {path}")
-    if (root := kitti2015_root(path)) is not None:
-        return "kitti2015", root
-    if (path / "im0.png").is_file() and (path / "disp0GT.pfm").is_file():
-        return "middlebury", path
-    if any((q / "im0.png").is_file() and (q / "disp0GT.pfm").is_file() for q in path.iterdir() if q.is_dir()):
-        return "middlebury", path
-    raise InputError(f"{path}: neither a KITTI 2015 stereo folder (image_2/ image_3/ disp_occ_0/) "
-                     "nor a Middlebury 2014 scene (im0.png im1.png disp0GT.pfm calib.txt)")
-
-
 def kitti_pairs(root: Path) -> list[tuple[str, Path, Path, Path]]:
     """``(name, left, right, ground truth)`` of every pair with ground truth."""
     out = []
@@ -277,7 +255,7 @@ def evaluate_middlebury(root: Path, overrides: list[str], limit: int | None = No
 
 
 def run(args: argparse.Namespace) -> dict:
-    layout, root = detect_layout(Path(args.data_dir))
+    layout, root = detect_layout(Path(args.data_dir), ("kitti2015", "middlebury"))
     if args.limit is not None and args.limit < 1:
         raise InputError("--limit must be at least 1")
     if layout == "kitti2015":

@@ -18,6 +18,7 @@ from functools import lru_cache
 
 import cv2
 
+from ..vocab import DASH_LENGTH, DASH_PERIOD
 from . import world as W
 from .textures import RipMap, RipSampler, periodic_noise
 
@@ -153,9 +154,9 @@ class GroundShader:
         tex = 1.0 + self.amp * noise
         col = self.base * tex[:, None]
         for sub, cl, ds, fs, paint in self.dashed:
-            p = np.mod(ds + s_ego, W.DASH_PERIOD)
-            cs = (_periodic_cum(p + fs / 2, W.DASH_PERIOD, W.DASH_LENGTH)
-                  - _periodic_cum(p - fs / 2, W.DASH_PERIOD, W.DASH_LENGTH)) / fs
+            p = np.mod(ds + s_ego, DASH_PERIOD)
+            cs = (_periodic_cum(p + fs / 2, DASH_PERIOD, DASH_LENGTH)
+                  - _periodic_cum(p - fs / 2, DASH_PERIOD, DASH_LENGTH)) / fs
             c = cl * cs.astype(np.float32)[:, None]
             ptex = (1.0 + 0.04 * noise[sub])[:, None]
             col[sub] = col[sub] * (1 - c) + c * paint * ptex

@@ -17,6 +17,7 @@ from functools import lru_cache
 import numpy as np
 
 from .. import schema
+from ..vocab import COCO_KEYPOINTS
 
 Z_NEAR = 0.3  # m, polygons are clipped to camera z >= Z_NEAR
 LIGHT_DIR = np.array([-0.5, 0.4, 0.8]) / np.linalg.norm([-0.5, 0.4, 0.8])
@@ -414,9 +415,6 @@ def mesh_box(mesh: Mesh, inst, camera, group: str) -> tuple[float, float, float,
 # ----------------------------------------------------------------------------- pedestrians
 
 STRIDE = 1.4  # m per full gait cycle
-COCO = ("nose", "left_eye", "right_eye", "left_ear", "right_ear", "left_shoulder", "right_shoulder",
-        "left_elbow", "right_elbow", "left_wrist", "right_wrist", "left_hip", "right_hip", "left_knee",
-        "right_knee", "left_ankle", "right_ankle")
 # (joint a, joint b, width as a fraction of the height, colour index: 0 shirt, 1 trousers, 2 skin, 3 shoes)
 LIMBS = {
     "left": (("left_hip", "left_knee", 0.075, 1), ("left_knee", "left_ankle", 0.062, 1),
@@ -498,7 +496,7 @@ def figure_box(inst, camera) -> tuple[float, float, float, float] | None:
 def keypoints(inst, camera) -> list[schema.Keypoint]:
     k = camera.intrinsics
     A, b = camera_transform(camera, inst)
-    names = list(COCO)
+    names = list(COCO_KEYPOINTS)
     P = np.array([inst.joints[n] for n in names])
     ego = inst.to_ego(P)
     cam = P @ A.T + b

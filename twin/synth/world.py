@@ -28,6 +28,7 @@ import numpy as np
 from .. import schema
 from ..calib import Calibration
 from ..geometry import Camera, Intrinsics, rot_z, transform
+from ..vocab import DASH_LENGTH, DASH_PERIOD
 from . import mesh as meshes
 
 GENERATOR_VERSION = "1.0.0"
@@ -39,8 +40,6 @@ EGO_SPEED = 10.0
 
 LANE_WIDTH = 3.5
 PAINT_WIDTH = 0.15
-DASH_LENGTH = 3.0
-DASH_PERIOD = 12.0  # 3 m paint + 9 m gap
 RIGHT_LINE = -LANE_WIDTH / 2
 KERB_RIGHT = -4.25  # inner edge of the right kerb (end of the parking strip)
 KERB_WIDTH = 0.2
@@ -501,10 +500,10 @@ class Scenario:
 
     # -- truth -------------------------------------------------------------------
 
-    def schema_camera(self) -> schema.Camera:
+    def schema_camera(self) -> schema.CameraInfo:
         k = self.camera.intrinsics
-        return schema.Camera(
-            intrinsics=schema.Intrinsics(fx=k.fx, fy=k.fy, cx=k.cx, cy=k.cy, width=k.width,
+        return schema.CameraInfo(
+            intrinsics=schema.IntrinsicsInfo(fx=k.fx, fy=k.fy, cx=k.cx, cy=k.cy, width=k.width,
                                          height=k.height, dist=list(k.dist)),
             T_ego_cam=self.camera.T_ego_cam.round(12).tolist(), baseline=self.calibration.baseline)
 
@@ -576,7 +575,7 @@ class Scenario:
         key = lambda o: o.track_id  # noqa: E731
         return schema.Frame(
             index=state.index, timestamp=_r(state.t, 6), image=image, camera=self.schema_camera(),
-            ego=schema.Ego(speed=_r(state.ego_speed, 6), yaw_rate=_r(state.ego_yaw_rate, 8), source="synthetic"),
+            ego=schema.EgoState(speed=_r(state.ego_speed, 6), yaw_rate=_r(state.ego_yaw_rate, 8), source="synthetic"),
             lanes=self.lanes(), objects=sorted(objects, key=key), traffic_lights=sorted(lights, key=key),
             signs=sorted(signs, key=key), stages=["synth"])
 

@@ -1,19 +1,17 @@
-"""Object depth from a depth map, range fusion and vehicle yaw from bird's-eye points.
-
-Pure functions, no stage: the stereo stage, the lifting stage and ``twin eval depth`` use
-them.
+"""Object depth from a depth map and vehicle yaw from bird's-eye points: helpers of the
+stereo and motion stages and of ``twin eval depth`` (no stage).
 
 - **robust box depth** (road-sign paper, "improved centroid depth filtering"): sample
   pixels inside the box (never outside it), drop invalid or non-positive depths, sort,
   average the middle part. Compared in ``twin eval depth`` with the plain centre pixel
-  and the box median.
-- **fusion** of the stereo depth with the ground-plane range by their expected errors:
-  stereo ``σZ = Z²·σd / (f·B)`` (grows with Z²), ground plane
-  ``σZ = Z²/h · sqrt(σpitch² + (σv/fy)²)`` (grows with pitch error and range).
+  and the box median; :func:`surface_depth` and :func:`near_face_depth` find the nearest
+  surface in the box instead.
+- **errors**: stereo ``σZ = Z²·σd / (f·B)`` (grows with Z²), shrunk for a statistic of
+  many matching blocks (:func:`box_statistic_sigma`); :func:`gated_box_depths` looks for
+  a box's stereo depth only where its monocular range allows the object to be.
 - **yaw** of a vehicle from its stereo points seen from above: a rectangle / L-shape fit
   (search over angles with the closeness criterion of Zhang et al., "Efficient L-shape
-  fitting for vehicle detection using laser scanners", IV 2017), else from the direction
-  of motion, else aligned with the ego lane.
+  fitting for vehicle detection using laser scanners", IV 2017).
 
 Convention (see :mod:`twin.geometry`): boxes are ``(x1, y1, x2, y2)`` pixels and a pixel
 ``(u, v)`` is inside when ``x1 <= u <= x2`` and ``y1 <= v <= y2`` (integer coordinates
@@ -29,7 +27,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from twin.calib import Calibration
 from twin.geometry import Camera
+from twin.lifting import height_sigmas, lift_ground, size_priors
+from twin.objects import Objects
+from twin.products import StereoResult
 
 DEFAULT_SAMPLES = 256
 DEFAULT_KEEP = 0.5
@@ -201,50 +203,7 @@ def box_statistic_sigma(pixel_sigma, box, scale: float = 1.0, block_size: int = 
     return pixel_sigma / math.sqrt(blocks)
 
 
-def ground_range_sigma(z, camera_height: float, pitch_sigma: float = 0.01,
-                       v_sigma: float = 1.0, fy: float = 720.0):
-    """Standard deviation of a ground-plane range ``Z ≈ h / tan(θ)`` (θ: angle of the
-    contact point below the horizon): ``σZ = Z²/h · sqrt(σpitch² + (σv/fy)²)``, from a
-    pitch error ``pitch_sigma`` (rad) and a bottom-edge error ``v_sigma`` (px)."""
-    z = np.asarray(z, dtype=np.float64)
-    out = z * z / camera_height * math.hypot(pitch_sigma, v_sigma / fy)
-    return float(out) if out.ndim == 0 else out
-
-
-def fuse_ranges(stereo_z, stereo_sigma, ground_z, ground_sigma) -> tuple[float, float]:
-    """Inverse-variance fusion of two range estimates: ``(z, sigma)``.
-
-    Either estimate may be missing (None, NaN or a non-positive sigma): the other is
-    returned as it is; with neither, ``(nan, nan)``.
-    """
-    def ok(z, s) -> bool:
-        return z is not None and s is not None and math.isfinite(z) and math.isfinite(s) and s > 0
-
-    a, b = ok(stereo_z, stereo_sigma), ok(ground_z, ground_sigma)
-    if a and b:
-        wa, wb = 1.0 / stereo_sigma ** 2, 1.0 / ground_sigma ** 2
-        return (wa * stereo_z + wb * ground_z) / (wa + wb), math.sqrt(1.0 / (wa + wb))
-    if a:
-        return float(stereo_z), float(stereo_sigma)
-    if b:
-        return float(ground_z), float(ground_sigma)
-    return float("nan"), float("nan")
-
-
 # -- 3D positions ----------------------------------------------------------------------------
-
-def ground_range(camera: Camera, boxes) -> tuple[np.ndarray, np.ndarray]:
-    """Camera-frame depth ``Z`` of the ground point under each box's bottom-edge midpoint
-    (where the object meets the road) and a mask of boxes whose point is on the ground
-    ahead (below the horizon). ``boxes`` ``(N, 4)``."""
-    b = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
-    bottom = np.column_stack(((b[:, 0] + b[:, 2]) / 2, b[:, 3]))
-    pts, ok = camera.pixel_to_ground(bottom)
-    z = np.full(len(b), np.nan)
-    if ok.any():
-        z[ok] = camera.ego_to_cam(pts[ok])[:, 2]
-    return z, ok & (z > 0)
-
 
 def pixel_point(camera: Camera, u, v, z) -> np.ndarray:
     """Ego-frame points ``(N, 3)`` of pixels at camera depth ``Z``: ``X = x·Z/f``,
@@ -281,15 +240,6 @@ class RectFit:
 def wrap_angle(a):
     """Angle(s) wrapped to ``[-pi, pi)``."""
     return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
-
-
-def fit_yaw_lshape(points_xy, angle_step: float = math.radians(1.0), d0: float = 0.2,
-                   min_size: tuple[float, float] = (0.0, 0.0),
-                   viewpoint: tuple[float, float] = (0.0, 0.0)
-                   ) -> tuple[float, tuple[float, float], tuple[float, float]]:
-    """Yaw, centre and size of a rectangle fitted to bird's-eye points (see :func:`fit_rectangle`)."""
-    f = fit_rectangle(points_xy, angle_step, d0, min_size, viewpoint)
-    return f.yaw, f.centre, f.size
 
 
 def fit_rectangle(points_xy, angle_step: float = math.radians(1.0), d0: float = 0.2,
@@ -362,24 +312,20 @@ def _long_axis_first(len1: float, len2: float, min_size: tuple[float, float]) ->
     return (len1 >= len2) != is_width
 
 
-def yaw_from_velocity(velocity_xy, min_speed: float = 1.0) -> float | None:
-    """Heading of the motion (rad) when the object moves faster than ``min_speed`` m/s."""
-    vx, vy = (float(x) for x in velocity_xy[:2])
-    if math.hypot(vx, vy) < min_speed:
-        return None
-    return math.atan2(vy, vx)
+def gated_box_depths(objects: Objects, depth: np.ndarray, calib: Calibration, stereo: StereoResult,
+                     statistic) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per object: the monocular near-face depth of lifting, the box's stereo depth by
+    ``statistic(depth, box, n, z_range=...)`` (:func:`surface_depth`,
+    :func:`near_face_depth`; NaN where none) and the error one pixel's disparity noise
+    gives it (matching at ``stereo.scale`` coarsens it), all ``(N,)`` m.
 
-
-def choose_yaw(shape_yaw: float | None = None, motion_yaw: float | None = None,
-               lane_yaw: float = 0.0) -> float:
-    """A vehicle's heading: the shape fit's axis (modulo pi) turned to agree with the
-    motion when both are known; else the motion; else the ego lane direction."""
-    if shape_yaw is not None and motion_yaw is not None:
-        cand = np.array([shape_yaw, shape_yaw + math.pi])
-        return float(wrap_angle(cand[np.argmin(np.abs(wrap_angle(cand - motion_yaw)))]))
-    if shape_yaw is not None:
-        cand = np.array([shape_yaw, shape_yaw + math.pi])  # the one nearer the lane direction
-        return float(wrap_angle(cand[np.argmin(np.abs(wrap_angle(cand - lane_yaw)))]))
-    if motion_yaw is not None:
-        return float(wrap_angle(motion_yaw))
-    return float(wrap_angle(lane_yaw))
+    The stereo depth is looked for only where the monocular cues allow the object to be
+    (within ``stereo.depth_gate`` sigmas, at least ``stereo.depth_gate_floor`` of its
+    range): a nearer occluder (or the road) in a far object's box is not the object."""
+    mono = lift_ground(calib.camera, objects.xyxy, size_priors(objects.cls), objects.flag("truncated"),
+                       height_sigma=height_sigmas(objects.cls))
+    gate = np.maximum(stereo.depth_gate * mono["near_sigma"], stereo.depth_gate_floor * mono["near_depth"])
+    z = np.array([statistic(depth, b, stereo.box_samples, z_range=(zm - g, zm + g))
+                  for b, zm, g in zip(objects.xyxy, mono["near_depth"], gate)], np.float64).reshape(-1)
+    sigma = stereo_depth_sigma(z, calib.camera.intrinsics.fx, calib.baseline, stereo.disparity_sigma / stereo.scale)
+    return mono["near_depth"], z, sigma

@@ -62,9 +62,9 @@ import cv2
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from twin.objects import box_array, box_iou, rows
 from twin.stage import Context, Stage, StageConfig
 
-from .track import box_iou
 
 COLOURS = ("red", "yellow", "green")
 # OpenCV hue (0-180) families: red wraps around 0; amber/yellow; green lamps are cyan-green
@@ -74,7 +74,7 @@ HUE_GREEN = (38, 97)
 
 
 @dataclass
-class LightsConfig(StageConfig):
+class TrafficLightsConfig(StageConfig):
     chroma_noise: float = 3.0  # levels of chroma above the housing's median that are still noise ...
     noise_sigmas: float = 0.5  # ... or this many robust standard deviations of the housing's chroma
     horizontal_ratio: float = 1.3  # width/height above which a housing is horizontal
@@ -148,7 +148,7 @@ def quantile(a: np.ndarray, q: float) -> float:
     return float(np.partition(flat, k)[k])
 
 
-def hue_confusion(cfg: LightsConfig) -> np.ndarray:
+def hue_confusion(cfg: TrafficLightsConfig) -> np.ndarray:
     """``M[c, f]``: how often a lamp of colour ``c`` shows hue family ``f`` (red, amber,
     green). Red and amber are neighbours (clipped red LEDs look orange, dim amber looks
     red), green is far from both: hue separates green from the others much more than it
@@ -177,9 +177,9 @@ def housing_rows(V: np.ndarray, S: np.ndarray, trim_max: float = 0.15) -> tuple[
     return top, bottom
 
 
-def classify_crop(crop: np.ndarray, cfg: LightsConfig | None = None, want_debug: bool = False) -> LightReading:
+def classify_crop(crop: np.ndarray, cfg: TrafficLightsConfig | None = None, want_debug: bool = False) -> LightReading:
     """Colour, facing and arrow of one traffic-light crop (BGR uint8)."""
-    cfg = cfg or LightsConfig()
+    cfg = cfg or TrafficLightsConfig()
     img, horizontal = orient(crop, cfg.horizontal_ratio)
     h, w = img.shape[:2]
     if h < 3 or w < 1:
@@ -361,10 +361,6 @@ def crop_box(image: np.ndarray, box: dict, pad: float = 0.0) -> np.ndarray | Non
     return image[b:d, a:c]
 
 
-def _box_array(box: dict) -> np.ndarray:
-    return np.array([box["x1"], box["y1"], box["x2"], box["y2"]], np.float64)
-
-
 def softmax(x: np.ndarray) -> np.ndarray:
     e = np.exp(x - x.max())
     return e / e.sum()
@@ -397,7 +393,7 @@ def is_flashing(history: list, window: float, now: float) -> bool:
     return float(np.diff(edges).max()) <= 1.5
 
 
-def transition_matrix(cfg: LightsConfig) -> np.ndarray:
+def transition_matrix(cfg: TrafficLightsConfig) -> np.ndarray:
     """``T[i, j]``: probability of colour ``i`` now given colour ``j`` a frame ago; a light
     mostly stays, and changes mostly along its cycle (red to green to yellow to red)."""
     T = np.zeros((3, 3))
@@ -413,7 +409,7 @@ class LightTracker:
     """Ids by box overlap (the detector gives lights none) and a per-track forward filter
     over the three colours; pure of I/O, its state is plain data."""
 
-    def __init__(self, cfg: LightsConfig) -> None:
+    def __init__(self, cfg: TrafficLightsConfig) -> None:
         self.cfg = cfg
         self.tracks: list[LightTrack] = []
         self.next_id = 1
@@ -484,15 +480,18 @@ class LightTracker:
         self.next_id = s.get("next_id", 1)
 
 
-class Lights(Stage):
+class TrafficLights(Stage):
     """Traffic-light colour (lamp position confirmed by hue), arrow, facing and flashing."""
 
     name = "traffic_lights"
-    Config = LightsConfig
-    requires = ("detect",)
+    Config = TrafficLightsConfig
+    consumes = ("traffic_lights.box",)
+    provides = ("traffic_lights.track_id", "traffic_lights.state", "traffic_lights.arrow", "traffic_lights.facing",
+                "traffic_lights.flashing")
     stateful = True
+    state_types = (LightTrack,)
 
-    def __init__(self, config: LightsConfig | None = None) -> None:
+    def __init__(self, config: TrafficLightsConfig | None = None) -> None:
         super().__init__(config)
         self.tracker = LightTracker(self.config)
 
@@ -506,7 +505,7 @@ class Lights(Stage):
             box = x.get("box")
             reading = None
             if box is not None:
-                boxes.append(_box_array(box))
+                boxes.append(box_array(box))
                 H, W = image.shape[:2]
                 cut = (box["x1"] <= c.border or box["y1"] <= c.border or box["x2"] >= W - 1 - c.border
                        or box["y2"] >= H - 1 - c.border)
@@ -522,7 +521,8 @@ class Lights(Stage):
             x["arrow"] = r.arrow if r is not None and s["state"] != "unknown" else "unknown"
         if lights:
             ctx.debug("lights", lambda: draw_lights(image, lights, readings, c))
-        return {"traffic_lights": lights}
+        fields = ("track_id", "state", "arrow", "facing", "flashing")
+        return {"traffic_lights": rows([x["key"] for x in lights], **{f: [x.get(f) for x in lights] for f in fields})}
 
     def state_dict(self) -> dict:
         return self.tracker.state()
@@ -540,13 +540,13 @@ def _to_bgr(gray01: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(np.clip(gray01 * 255.0, 0, 255).astype(np.uint8), cv2.COLOR_GRAY2BGR)
 
 
-def draw_decision(crop: np.ndarray, cfg: LightsConfig | None = None, scale: int = 4) -> np.ndarray:
+def draw_decision(crop: np.ndarray, cfg: TrafficLightsConfig | None = None, scale: int = 4) -> np.ndarray:
     """One light's decision as a panel: the oriented ROI with the housing rows, the three
     segments (the chosen one framed in its colour) and the lamp box; the lamp map; the
     colour mass by hue family (red, amber, green drawn in their colours); the arrow mask
     with its contour and minimum-area rectangle; bars of the segment brightness and hue
     evidence; the decision as text."""
-    cfg = cfg or LightsConfig()
+    cfg = cfg or TrafficLightsConfig()
     r = classify_crop(crop, cfg, want_debug=True)
     d = r.debug
     img = d.get("oriented", orient(crop, cfg.horizontal_ratio)[0])
@@ -610,7 +610,7 @@ def draw_decision(crop: np.ndarray, cfg: LightsConfig | None = None, scale: int 
     return np.vstack([strip, label])
 
 
-def draw_lights(image: np.ndarray, lights: list[dict], readings: list, cfg: LightsConfig) -> np.ndarray:
+def draw_lights(image: np.ndarray, lights: list[dict], readings: list, cfg: TrafficLightsConfig) -> np.ndarray:
     """The frame with each light's box and smoothed state, and below it the decision panel
     of every light (ROI, segments, masks), scaled to a common height."""
     out = image.copy()

@@ -1,0 +1,244 @@
+"""Brake stage: brake lights ON/OFF per tracked vehicle (``objects.brake``).
+
+The rear-lamp regions of each box come from :mod:`stages.lamp_signals`.
+
+**Brake** (:func:`brake_ratio`, :class:`BrakeFilter`), after the Einstein Vision report's
+YCbCr method, per frame: the share of lamp-region pixels that are lit red, i.e. bright
+in luminance Y above an adaptive threshold (``y_factor`` × the median Y of the vehicle's
+own red-chroma pixels, at least ``y_floor``: a threshold on the red parts of the vehicle
+rather than on all of it, so a white body brighter than its lit lamps does not hide
+them; and, where the body between the lamps is itself red paint, above that paint's
+brightness) and red in chroma (Cr at least ``cr_min`` above neutral and ``red_hue`` ×
+the blue deficit, which keeps amber indicators and orange paint out).
+Across frames, per track: where the vehicle's lamps blink (the indicator stage's test on
+the left/right lamp energies: hazard lights, red turn signals, amber glow over red
+paint) the ratio's minimum over ``blink_steady`` s, the blink's dark phase, otherwise the
+ratio itself (or its minimum over ``steady_window`` s), compared with the track's own
+rolling baseline (the
+ratio with the lamps off: it follows the ratio quickly while off, drops at once when the
+ratio falls below it and creeps up only slowly while on); ON when the ratio exceeds the
+baseline by ``on_delta`` (and by ``on_factor`` × the baseline), OFF again only below
+``off_delta``: hysteresis.
+
+Debug image: ``brake`` (each vehicle's lamp regions and lit-red mask, ratio against baseline).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from twin.stage import Context, Stage, StageConfig
+from twin.vocab import VEHICLES
+
+from .lamp_signals import (LAMP_BGR, BlinkConfig, LampHistory, classify_indicator, faces_camera, lamp_energy,
+                           lamp_regions, occluders_of, rows_with, vehicle_boxes, visible_mask, ycrcb)
+
+
+@dataclass
+class BrakeConfig(StageConfig):
+    y_floor: float = 90.0  # Y levels: lit red pixels are at least this bright ...
+    y_factor: float = 0.8  # ... and at least this share of the median Y of the vehicle's red pixels
+    cr_min: float = 20.0  # Cr above neutral (128) of a red pixel ...
+    red_hue: float = 1.5  # ... and above this multiple of its blue deficit (orange and amber are not red)
+    paint_share: float = 0.3  # the body between the lamps is red paint when this share of it is red ...
+    paint_margin: float = 1.2  # ... and then lit lamps must be this much brighter than that paint
+    steady_window: float = 0.0  # s: judge the ratio's minimum over this window (glints)
+    blink_steady: float = 0.45  # s: with blinking lamps the ratio is judged by its minimum over this
+    baseline_prior: float = 0.02  # ratio of lamps off, for a track first seen with lit-looking lamps
+    lit_ratio: float = 0.1  # a first ratio this high is taken as lit (its baseline is the prior)
+    baseline_up_off: float = 0.2  # per frame: how fast the baseline follows the ratio while off
+    baseline_up_on: float = 0.005  # ... and while on (slow creep)
+    on_delta: float = 0.05  # ratio above the baseline that switches the brake on
+    on_factor: float = 1.5  # ... and at least this multiple of the baseline
+    off_delta: float = 0.025  # below this above the baseline it switches off again
+    min_height: float = 12.0  # px: smaller boxes are "unknown"
+    min_visible: float = 0.5  # share of the lamp regions not hidden by nearer objects to measure
+    max_age: int = 10  # frames a track's lamp memory is kept without the track
+
+
+def brake_pixels(ycc: np.ndarray, y_thresh: float, cr_min: float, red_hue: float = 1.5) -> np.ndarray:
+    """Lit-red mask of a YCrCb patch: Y above ``y_thresh``, Cr at least ``cr_min`` above
+    neutral and ``red_hue`` × the blue deficit (128 - Cb): red, not amber or orange."""
+    Y, Cr, Cb = ycc[..., 0], ycc[..., 1] - 128.0, 128.0 - ycc[..., 2]
+    return (Y > y_thresh) & (Cr > cr_min) & (Cr > red_hue * Cb)
+
+
+def _red_y(p: np.ndarray, cfg: BrakeConfig) -> np.ndarray:
+    """Y of the red-chroma pixels of a YCrCb patch (any brightness)."""
+    cr, cb = p[..., 1] - 128.0, 128.0 - p[..., 2]
+    return p[..., 0][(cr > cfg.cr_min) & (cr > cfg.red_hue * cb)]
+
+
+def _median(a: np.ndarray) -> float:
+    return float(np.partition(a, a.size // 2)[a.size // 2])
+
+
+def brake_threshold(patches: list[np.ndarray], cfg: BrakeConfig, paint: np.ndarray | None = None) -> float:
+    """The adaptive Y threshold, the largest of: ``y_floor`` (unlit lamps are darker);
+    ``y_factor`` × the median Y of the red-chroma pixels of the lamp regions (where lit
+    lamps make up most of them, glare around them no longer counts); and, where the body
+    between the lamps (``paint``, a YCrCb patch) is itself red, ``paint_margin`` × that
+    paint's median Y (lamps must outshine red paint)."""
+    ys = [_red_y(p, cfg) for p in patches if p.size]
+    ys = np.concatenate(ys) if ys else np.zeros(0)
+    thr = cfg.y_floor if ys.size == 0 else max(cfg.y_floor, cfg.y_factor * _median(ys))
+    if paint is not None and paint.size:
+        red = _red_y(paint, cfg)
+        if red.size >= cfg.paint_share * paint.shape[0] * paint.shape[1]:
+            thr = max(thr, cfg.paint_margin * _median(red))
+    return thr
+
+
+def brake_ratio(image: np.ndarray, box: dict, cfg: BrakeConfig | None = None, want_mask: bool = False,
+                occluders: list | None = None) -> tuple[float | None, dict]:
+    """Share of lit-red pixels over the three lamp regions of a vehicle box (less the
+    pixels of ``occluders``, nearer objects' boxes; None where less than ``min_visible``
+    of the regions is seen), and (with ``want_mask``) the regions and their masks."""
+    cfg = cfg or BrakeConfig()
+    H, W = image.shape[:2]
+    rects = lamp_regions(box, W, H, paint=True)
+    paint_rect = rects.pop("paint")
+    patches = {k: ycrcb(image, r) for k, r in rects.items()}
+    seen = {k: visible_mask(r, occluders or []) for k, r in rects.items()}
+    paint = ycrcb(image, paint_rect)
+    paint_seen = visible_mask(paint_rect, occluders or [])
+    thr = brake_threshold([p if seen[k] is None else p[seen[k]] for k, p in patches.items()], cfg,
+                          paint if paint_seen is None else paint[paint_seen][None])
+    lit = total = 0
+    masks = {}
+    for k, p in patches.items():
+        if p.size == 0:
+            continue
+        m = brake_pixels(p, thr, cfg.cr_min, cfg.red_hue)
+        if seen[k] is not None:
+            m &= seen[k]
+            total += int(np.count_nonzero(seen[k]))
+        else:
+            total += m.size
+        lit += int(np.count_nonzero(m))
+        if want_mask:
+            masks[k] = m
+    area = sum(p.shape[0] * p.shape[1] for p in patches.values())
+    if total < cfg.min_visible * area or total == 0:
+        return None, ({"rects": rects, "masks": masks, "y_thresh": thr} if want_mask else {})
+    return lit / total, ({"rects": rects, "masks": masks, "y_thresh": thr} if want_mask else {})
+
+
+@dataclass
+class BrakeFilter:
+    """Per-track brake state: recent ratios, rolling baseline, hysteresis."""
+
+    recent: list = field(default_factory=list)  # (timestamp, ratio) over the steady windows
+    baseline: float | None = None
+    on: bool = False
+    blinking: bool = False
+    lamps: "LampHistory" = None  # left/right lamp energy, to tell blinking lamps
+    last_frame: int = 0
+
+    def update(self, t: float, ratio: float, cfg: BrakeConfig,
+               energies: tuple | None = None) -> tuple[bool, float, float]:
+        """Push a frame's ratio (and the left/right lamp energies); returns (on, steady
+        ratio, baseline)."""
+        span = max(cfg.steady_window, cfg.blink_steady)
+        self.recent = [(u, r) for u, r in self.recent if u > t - span - 1e-6] + [(t, ratio)]
+        # lamps blinking (hazard, turn signals: red ones, or amber glow over red paint) are
+        # not braking: judge the ratio by the blink's dark phases, its minimum over a period
+        if energies is not None and None not in energies:
+            icfg = BlinkConfig()
+            if self.lamps is None:
+                self.lamps = LampHistory()
+            self.lamps.push(t, energies[0], energies[1], icfg.window)
+            h = self.lamps
+            self.blinking = (len(h.t) >= 5 and classify_indicator(np.array(h.t), np.array(h.left),
+                                                                   np.array(h.right), icfg)[0] != "none")
+        window = max(cfg.steady_window, cfg.blink_steady if self.blinking else 0.0)
+        steady = min(r for u, r in self.recent if u > t - window - 1e-6)
+        if self.baseline is None:  # first sight: lamps off, unless the ratio already looks lit
+            self.baseline = steady if steady < cfg.lit_ratio else cfg.baseline_prior
+        b = self.baseline
+        if self.on:
+            self.on = steady - b > cfg.off_delta
+        else:
+            self.on = steady - b > cfg.on_delta and steady > cfg.on_factor * b
+        if steady < b:
+            b = 0.5 * (b + steady)
+        else:
+            b += (cfg.baseline_up_on if self.on else cfg.baseline_up_off) * (steady - b)
+        self.baseline = b
+        return self.on, steady, b
+
+
+class Brake(Stage):
+    """Brake lights ON/OFF per vehicle track: lit-red pixel ratio (YCbCr) in the rear-lamp
+    regions against the track's own baseline, with hysteresis."""
+
+    name = "brake"
+    Config = BrakeConfig
+    consumes = ("objects.track_id", "objects.box", "objects.cls")
+    uses = ("objects.yaw", "objects.center")
+    provides = ("objects.brake",)
+    stateful = True
+    state_types = (BrakeFilter, LampHistory)
+
+    def __init__(self, config: BrakeConfig | None = None) -> None:
+        super().__init__(config)
+        self.filters: dict[int, BrakeFilter] = {}
+        self.frame_no = 0
+
+    def process(self, ctx: Context) -> dict:
+        c = self.config
+        self.frame_no += 1
+        objects = [dict(o) for o in ctx.get("objects", [])]
+        for o in objects:
+            if o.get("cls") in VEHICLES:
+                o["brake"] = "unknown"  # unless measured below: too small, untracked, seen from the front
+        todo = [o for o in vehicle_boxes(objects, c.min_height) if not faces_camera(o)]
+        image = ctx.frame.image if todo else None
+        shown = []
+        for o in todo:
+            ratio, info = brake_ratio(image, o["box"], c, want_mask=True, occluders=occluders_of(o, objects))
+            f = self.filters.setdefault(int(o["track_id"]), BrakeFilter())
+            f.last_frame = self.frame_no
+            if ratio is None:  # lamps hidden: the last state holds, if any
+                o["brake"] = ("on" if f.on else "off") if f.baseline is not None else "unknown"
+                continue
+            occ = occluders_of(o, objects)
+            energies = tuple(lamp_energy(image, info["rects"][k], occ) for k in ("left", "right"))
+            on, steady, base = f.update(ctx.frame.timestamp, ratio, c, energies)
+            o["brake"] = "on" if on else "off"
+            shown.append((o, info, steady, base))
+        self.filters = {k: f for k, f in self.filters.items() if self.frame_no - f.last_frame <= c.max_age}
+        if shown:
+            ctx.debug("brake", lambda: draw_brake(image, shown))
+        return {"objects": rows_with(objects, "brake")}
+
+    def state_dict(self) -> dict:
+        return {"filters": self.filters, "frame_no": self.frame_no}
+
+    def load_state(self, state: dict | None) -> None:
+        state = state or {}
+        self.filters = dict(state.get("filters", {}))
+        self.frame_no = state.get("frame_no", 0)
+
+
+
+def draw_brake(image: np.ndarray, shown: list) -> np.ndarray:
+    """The frame with each vehicle's lamp regions, lit-red pixels painted red, and the
+    ratio against its baseline."""
+    out = image.copy()
+    for o, info, steady, base in shown:
+        for k, (x0, y0, x1, y1) in info["rects"].items():
+            m = info["masks"].get(k)
+            if m is not None and m.size:
+                roi = out[y0:y1, x0:x1]
+                roi[m] = (0, 0, 255)
+            cv2.rectangle(out, (x0, y0), (max(x1 - 1, x0), max(y1 - 1, y0)), (255, 255, 0), 1)
+        b = o["box"]
+        colour = LAMP_BGR[o["brake"]]
+        cv2.rectangle(out, (int(b["x1"]), int(b["y1"])), (int(b["x2"]), int(b["y2"])), colour, 1)
+        cv2.putText(out, f"#{o['track_id']} {o['brake']} {steady:.2f}/{base:.2f}",
+                    (int(b["x1"]), max(int(b["y1"]) - 3, 9)), cv2.FONT_HERSHEY_SIMPLEX, 0.35, colour, 1, cv2.LINE_AA)
+    return out

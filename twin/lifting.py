@@ -1,0 +1,158 @@
+"""Ground-plane lifting: 2D boxes to 3D positions, and the error model of the result.
+
+The midpoint of a box's bottom edge is where the object meets the road; its ray meets
+the ground plane (camera height and pitch from calibration). That point is the object's
+*near* side, so the centre lies further along the viewing direction by the distance from
+a box's surface to its centre along that ray (class size priors, object aligned with the
+road). Traffic lights and signs hang at a mounting height instead of standing on the road.
+
+Used by the lift stage and by every stage that needs to know how a lifted range errs
+(stereo gates its box depths by it, motion and tracking weigh positions by it).
+
+Convention: ego frame (x forward, y left, z up, m); camera frame OpenCV; ``size`` =
+(length, width, height) m; boxes xyxy px.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .geometry import Camera
+from .vocab import HEIGHT_SIGMA, size_prior
+
+
+def size_priors(classes) -> np.ndarray:
+    """Class size priors ``(N, 3)`` (length, width, height, m)."""
+    return np.array([size_prior(c) for c in classes], np.float64).reshape(-1, 3)
+
+
+def height_sigmas(classes: list[str]) -> np.ndarray:
+    return np.array([HEIGHT_SIGMA.get(c, HEIGHT_SIGMA["other"]) for c in classes])
+
+
+def near_depth_from_height(box_h: np.ndarray, size: np.ndarray, fy: float, cam_height: float) -> np.ndarray:
+    """Depth of a road-aligned box's near face from its 2D box height (pinhole).
+
+    The box bottom is the near bottom edge; its top is the far top edge for objects lower
+    than the camera (seen from above) and the near top edge for taller ones, so
+    ``box_h = fy·(hc/Zn - (hc - H)/(Zn + L))`` or ``fy·H/Zn``; solved by fixed-point steps.
+    """
+    box_h = np.maximum(box_h, 1.0)
+    length, height = size[:, 0], size[:, 2]
+    z = fy * height / box_h
+    low = height < cam_height
+    for _ in range(4):
+        z_low = fy * (cam_height - (cam_height - height) * z / (z + length)) / box_h
+        z = np.where(low, z_low, fy * height / box_h)
+    return z
+
+
+def lift_ground(camera: Camera, boxes: np.ndarray, sizes: np.ndarray, truncated: np.ndarray,
+                horizon_margin: float = 4.0, refine_size: bool = True, pitch_sigma: float = 0.015,
+                height_sigma: float | np.ndarray = 0.08, border: float = 2.0, extra_z: np.ndarray | None = None,
+                extra_sigma: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """3D centres ``(N, 3)``, sizes ``(N, 3)``, confidences ``(N,)``, the camera depth
+    of the near face ``near_depth (N,)`` of road objects and its expected error
+    ``near_sigma (N,)`` (m).
+
+    Each object is a box of its class size aligned with the road. The depth of its near
+    face comes from two cues fused by their expected errors: the bottom edge on the ground
+    plane (a road-pitch error ``pitch_sigma`` rad moves it by about ``Z²·σ/h``) and the box
+    height against the class height (relative error ``height_sigma``). A box cut by the
+    image bottom or sitting at the horizon has no ground cue; one cut at the top no height
+    cue. ``extra_z`` / ``extra_sigma`` add a measured near-face depth (e.g. stereo; NaN
+    where missing) to the fusion. The lateral position comes from the box's left and right edges, which are the
+    box's outermost corners (near or far, depending on the side), using only edges not cut
+    by the image border. The centre is then half a length beyond the near face.
+    """
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
+    sizes = np.asarray(sizes, np.float64).reshape(-1, 3).copy()
+    truncated = np.asarray(truncated, bool).reshape(-1)
+    n = len(boxes)
+    if n == 0:
+        return {"center": np.zeros((0, 3)), "size": np.zeros((0, 3)), "confidence": np.zeros(0),
+                "near_depth": np.zeros(0), "near_sigma": np.zeros(0)}
+    k = camera.intrinsics
+    hc = camera.height
+    x1, y1, x2, y2 = boxes.T
+    mid = (x1 + x2) / 2
+    ground, hit = camera.pixel_to_ground(np.column_stack((mid, y2)))
+    below = y2 - camera.horizon_v()
+    use_ground = hit & (below > horizon_margin) & (y2 < k.height - border)
+    use_height = y1 > border
+
+    box_h = y2 - y1
+    z_h = near_depth_from_height(box_h, sizes, k.fy, hc)
+    z_g = camera.ego_to_cam(np.where(use_ground[:, None], ground, 0.0))[:, 2]
+    var_g = (z_g**2 * pitch_sigma / hc) ** 2 + (0.02 * z_g) ** 2
+    var_h = (height_sigma * z_h) ** 2
+    w_g = np.where(use_ground, 1.0 / np.maximum(var_g, 1e-9), 0.0)
+    w_h = np.where(use_height | ~use_ground, 1.0 / var_h, 0.0)
+    z_sum, w_sum = np.where(use_ground, z_g, 0.0) * w_g + z_h * w_h, w_g + w_h
+    if extra_z is not None:
+        ok = np.isfinite(extra_z) & np.isfinite(extra_sigma) & (np.nan_to_num(extra_sigma) > 0)
+        w_x = np.where(ok, 1.0 / np.where(ok, extra_sigma, 1.0) ** 2, 0.0)
+        z_sum, w_sum = z_sum + np.where(ok, extra_z, 0.0) * w_x, w_sum + w_x
+    z_near = z_sum / w_sum
+
+    length, width = sizes[:, 0], sizes[:, 1]
+    # tangent of the viewing angle of each box edge (undistorted), then the lateral position
+    # of the box side that edge touches: the near corner if the side faces away from the axis
+    tl = camera.pixel_to_ray(np.column_stack((x1, y2)))
+    tr = camera.pixel_to_ray(np.column_stack((x2, y2)))
+    tan_l, tan_r = tl[:, 0] / tl[:, 2], tr[:, 0] / tr[:, 2]
+    z_far = z_near + length
+    x_left = tan_l * np.where(tan_l < 0, z_near, z_far) + width / 2
+    x_right = tan_r * np.where(tan_r > 0, z_near, z_far) - width / 2
+    ok_l, ok_r = x1 > border, x2 < k.width - border
+    x_c = np.where(ok_l & ok_r, (x_left + x_right) / 2, np.where(ok_l, x_left, np.where(ok_r, x_right,
+                   tan_l * z_near / 2 + tan_r * z_near / 2)))
+    z_c = z_near + length / 2
+    # camera-frame height of the ground under (x_c, z_c): on the plane ego z = 0
+    R = camera.R
+    y_g = -(camera.t[2] + R[2, 0] * x_c + R[2, 2] * z_c) / R[2, 1]
+    foot = camera.cam_to_ego(np.column_stack((x_c, y_g, z_c)))
+
+    if refine_size:
+        # box height at the fused depth gives the object's height, within reason
+        h_obs = box_h * z_near / k.fy
+        sizes[:, 2] = np.where(use_ground & use_height,
+                               np.clip(h_obs, 0.75 * sizes[:, 2], 1.35 * sizes[:, 2]), sizes[:, 2])
+    centre = np.column_stack((foot[:, :2], sizes[:, 2] / 2))
+    near_sigma = 1.0 / np.sqrt(w_sum)
+    conf = np.clip(1.0 - near_sigma / z_near / 0.25, 0.05, 1.0) * np.where(truncated, 0.6, 1.0)
+    return {"center": centre, "size": sizes, "confidence": conf, "near_depth": z_near, "near_sigma": near_sigma}
+
+
+def lift_mounted(camera: Camera, boxes: np.ndarray, mount_height: float, part_height: float) -> tuple[np.ndarray, np.ndarray]:
+    """Centres ``(N, 3)`` and confidences of lights/signs: the box centre's ray meets the
+    plane ``z = mount_height``; where that is ill-conditioned (the ray runs nearly level
+    with the plane) the range comes from the part's real height instead."""
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
+    if len(boxes) == 0:
+        return np.zeros((0, 3)), np.zeros(0)
+    k = camera.intrinsics
+    centre_px = np.column_stack(((boxes[:, 0] + boxes[:, 2]) / 2, (boxes[:, 1] + boxes[:, 3]) / 2))
+    pts, hit = camera.pixel_to_ground(centre_px, z=mount_height)
+    rays = camera.pixel_to_ray(centre_px)
+    depth_size = k.fy * part_height / np.maximum(boxes[:, 3] - boxes[:, 1], 1.0)
+    by_size = camera.cam_to_ego(rays / rays[:, 2:3] * depth_size[:, None])
+    rng_plane = np.linalg.norm(np.where(hit[:, None], pts, 0.0)[:, :2] - camera.t[:2], axis=1)
+    # trust the plane while it gives no more than twice the size-based range
+    rng_size = np.linalg.norm(by_size[:, :2] - camera.t[:2], axis=1)
+    good = hit & (rng_plane < 2.0 * rng_size) & (rng_plane > 0.5 * rng_size)
+    return np.where(good[:, None], pts, by_size), np.where(good, 0.8, 0.3)
+
+
+def measurement_cov(xy: np.ndarray, origin: np.ndarray, rel_sigma: float, confidence: float = 1.0) -> np.ndarray:
+    """2x2 covariance of a lifted ground point: long along the viewing ray (range error
+    grows with range), narrow across it, inflated where lifting had little to go on
+    (truncated boxes, objects at the horizon: low ``confidence``)."""
+    d = xy - origin
+    r = max(float(np.linalg.norm(d)), 1.0)
+    u = d / r
+    inflate = 1.0 / max(confidence, 0.1)
+    s_r = (0.2 + rel_sigma * r) * inflate
+    s_t = (0.1 + 0.005 * r) * inflate
+    R = np.array([[u[0], -u[1]], [u[1], u[0]]])
+    return R @ np.diag([s_r**2, s_t**2]) @ R.T
