@@ -224,7 +224,6 @@ class Brake(Stage):
         self.frame_no = state.get("frame_no", 0)
 
 
-
 def draw_brake(image: np.ndarray, shown: list) -> np.ndarray:
     """The frame with each vehicle's lamp regions, lit-red pixels painted red, and the
     ratio against its baseline."""

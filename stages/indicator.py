@@ -102,7 +102,6 @@ class Indicator(Stage):
         self.frame_no = state.get("frame_no", 0)
 
 
-
 def draw_blink_trace(t: np.ndarray, left: np.ndarray, right: np.ndarray, fits: tuple, label: str,
                      size: tuple[int, int] = (240, 120)) -> np.ndarray:
     """Plot of a track's left (amber) and right (cyan) lamp energy over its history, with

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from twin.objects import rows
+from twin.objects import BOX_KEYS, box_array, rows
 from twin.vocab import VEHICLES
 
 # fractions of the box: (x0, x1, y0, y1)
@@ -236,9 +236,9 @@ class LampHistory:
     def smooth(self, box: dict, alpha: float) -> dict:
         """The track's box smoothed over frames (exponentially, weight ``alpha`` on the
         new box): lamp regions that do not jitter with the detector's box edges."""
-        b = np.array([box["x1"], box["y1"], box["x2"], box["y2"]], np.float64)
+        b = box_array(box)
         self.box = b if self.box is None or alpha >= 1.0 else alpha * b + (1.0 - alpha) * self.box
-        return dict(zip(("x1", "y1", "x2", "y2"), (float(v) for v in self.box)))
+        return dict(zip(BOX_KEYS, (float(v) for v in self.box)))
 
     def push(self, t: float, left: float, right: float, window: float) -> None:
         if self.first is None:

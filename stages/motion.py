@@ -84,7 +84,6 @@ from .box_depth import box_statistic_sigma, gated_box_depths, surface_depth
 from .box_flow import BoxMotion, box_motion, box_tracks
 
 
-
 @dataclass
 class MotionConfig(StageConfig):
     window: float = 1.0  # s of history in the velocity fit

@@ -36,6 +36,7 @@ import argparse
 from pathlib import Path
 
 from twin.errors import InputError
+from twin.objects import box_array
 from twin.vocab import VEHICLES
 
 HELP = ("traffic-light colour on labelled crops (traffic-lights DATA_DIR: red/ yellow/ green/), or brake, "
@@ -144,12 +145,6 @@ def evaluate_crops(root: Path, sets: list[str], limit: int | None = None) -> dic
 # ----------------------------------------------------------------------------- synthetic
 
 
-def _box(b: dict):
-    import numpy as np
-
-    return np.array([b["x1"], b["y1"], b["x2"], b["y2"]], np.float64)
-
-
 def visible_fraction(box, nearer: list, region: tuple[float, float, float, float] = (0.0, 1.0, 0.3, 0.8)) -> float:
     """Share of a region of a box (fractions ``x0, x1, y0, y1`` of it) not covered by the
     nearer boxes."""
@@ -179,10 +174,10 @@ def vehicle_targets(frame: dict, min_height: float) -> dict[int, dict]:
     for o in objs:
         if o["cls"] not in VEHICLES or o.get("truncated"):
             continue
-        b = _box(o["box"])
+        b = box_array(o["box"])
         if b[3] - b[1] < min_height:
             continue
-        nearer = [_box(p["box"]) for p in objs if p is not o and rng[id(p)] < rng[id(o)]]
+        nearer = [box_array(p["box"]) for p in objs if p is not o and rng[id(p)] < rng[id(o)]]
         if min(visible_fraction(b, nearer, REGIONS[k]) for k in ("left", "right")) < 0.75:
             continue
         vehicles[o["track_id"]] = o

@@ -43,6 +43,7 @@ from pathlib import Path
 import numpy as np
 
 from twin.kitti import FRAME_INTERVAL
+from twin.objects import box_array, boxes_of
 
 HELP = "moving/parked/stopped accuracy: synthetic (--synth-seed) or the KITTI tracking layout (--boxes gt)"
 WARMUP = 1.0  # s
@@ -86,8 +87,7 @@ def _box_match(objs: list[dict], box, tol: float = 0.02) -> dict | None:
     """The output object whose box is the replayed ``box`` (rounded to 0.01 px by detection)."""
     if not objs:
         return None
-    b = np.array([[o["box"][k] for k in ("x1", "y1", "x2", "y2")] for o in objs])
-    d = np.abs(b - np.asarray(box, np.float64)).max(axis=1)
+    d = np.abs(boxes_of(objs) - np.asarray(box, np.float64)).max(axis=1)
     j = int(np.argmin(d))
     return objs[j] if d[j] <= tol else None
 
@@ -132,7 +132,7 @@ def run_synthetic(args: argparse.Namespace) -> dict:
                 for o in fr["objects"]:
                     b = o["box"]
                     f.write(json.dumps({"frame": fr["index"], "cls": o["cls"], "score": 1.0,
-                                        "box": [b["x1"], b["y1"], b["x2"], b["y2"]]}) + "\n")
+                                        "box": box_array(b).tolist()}) + "\n")
         source = open_source(data)
         stages = [Detect(DetectConfig(backend="files", boxes=str(boxes), min_height=0.0)), Lift(), Track(), Motion()]
         if not args.no_flow:
@@ -158,7 +158,7 @@ def run_synthetic(args: argparse.Namespace) -> dict:
             if t < WARMUP or lb["motion"] == "unknown":
                 continue
             b = lb["box"]
-            o = _box_match(fr["objects"], [b["x1"], b["y1"], b["x2"], b["y2"]])
+            o = _box_match(fr["objects"], box_array(b))
             got = o["motion"] if o is not None else "unknown"
             n += 1
             good = got == lb["motion"]

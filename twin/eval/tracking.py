@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from twin.kitti import FRAME_INTERVAL
+from twin.objects import boxes_of
 
 HELP = "id switches, world velocity error and moving/parked accuracy on the KITTI tracking layout"
 DT = FRAME_INTERVAL
@@ -109,7 +110,7 @@ def run(args: argparse.Namespace) -> dict:
         for frame in frames:
             t = frame["index"]
             objs = [o for o in frame["objects"] if o.get("track_id") is not None]
-            boxes = np.array([[o["box"][k] for k in ("x1", "y1", "x2", "y2")] for o in objs]).reshape(-1, 4)
+            boxes = boxes_of(objs)
             for lb in labels.get(t, []):
                 if lb.kind not in ("Car", "Van") or not len(boxes):
                     continue
