@@ -1,6 +1,7 @@
-"""Screenshots of both viewers from a synthetic run, in headless Chromium.
+"""Screenshots of both viewers from a synthetic run or a run folder, in headless Chromium.
 
     python -m twin.viewer.screenshots [--out docs] [--source auto|synth|sample] [--frames 40]
+    python -m twin.viewer.screenshots --run RUN [--frame K] [--prefix tesla-]
 
 writes ``docs/rerun.png`` (the Rerun web viewer, served offline by ``rerun --serve-web``
 from the wheel) and ``docs/viser.png`` (the Viser page). ``--source synth`` renders a
@@ -651,6 +652,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="frames in the run; the one showing the most is picked (default: %(default)s)")
     ap.add_argument("--size", default="1280x720", help="viewport WIDTHxHEIGHT (default: %(default)s)")
     ap.add_argument("--only", choices=("rerun", "viser"), help="take one of the two screenshots")
+    ap.add_argument("--run", help="a finished run folder (e.g. of real footage) instead of a synthetic run")
+    ap.add_argument("--frame", type=int, help="frame to show (default: the one that shows the most)")
+    ap.add_argument("--prefix", default="", help="file name prefix: PREFIXrerun.png, PREFIXviser.png")
     args = ap.parse_args(argv)
     reason = browser_unavailable()
     if reason:
@@ -662,19 +666,25 @@ def main(argv: list[str] | None = None) -> int:
     from .rerun_view import record_run
 
     with tempfile.TemporaryDirectory(prefix="twin-shots-") as tmp:
-        run, frames_dir = synthetic_run(Path(tmp), args.source, args.frames)
-        k = showcase_frame(run, frames_dir)
+        if args.run:
+            run, frames_dir = Path(args.run), None
+            if not (run / "frames").is_dir():
+                print(f"screenshots: {run} holds no frames/ (not a twin run folder)", file=sys.stderr)
+                return 2
+        else:
+            run, frames_dir = synthetic_run(Path(tmp), args.source, args.frames)
+        k = showcase_frame(run, frames_dir) if args.frame is None else args.frame
         print(f"showing frame {k} of {run}")
         if args.only in (None, "rerun"):
             rrd = Path(tmp) / "twin.rrd"
             record_run(run, rrd, frames_dir=frames_dir, play_state="following", limit=k + 1)
             img = screenshot_rerun(rrd, (w, h))
-            cv2.imwrite(str(out / "rerun.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
-            print(f"wrote {out / 'rerun.png'}")
+            cv2.imwrite(str(out / f"{args.prefix}rerun.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+            print(f"wrote {out / f'{args.prefix}rerun.png'}")
         if args.only in (None, "viser"):
             img = screenshot_viser(run, frame=k, size=(w, h), frames_dir=frames_dir)
-            cv2.imwrite(str(out / "viser.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
-            print(f"wrote {out / 'viser.png'}")
+            cv2.imwrite(str(out / f"{args.prefix}viser.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+            print(f"wrote {out / f'{args.prefix}viser.png'}")
     return 0
 
 
