@@ -211,7 +211,7 @@ def test_synth_folder_reads_truth(tmp_path, run_dir):
         (syn / "truth" / f"{i:06d}.json").write_text(json.dumps(doc))
     run = RunFolder(syn)
     assert run.frames_dir.name == "truth" and len(run) == 2
-    assert run.image_path(run[0]) == syn / "left" / "000000.jpg"
+    assert run.image_path(run[0]) == (syn / "left" / "000000.jpg").resolve()
     _, rows = read_recording(write_recording(syn, tmp_path / "s.rrd"))
     assert "EncodedImage:blob" in rows["/world/ego/camera/image"][1]
 
@@ -224,8 +224,8 @@ def test_encode_image(tmp_path):
     cv2.imwrite(str(png), img)
     data, media = encode_image(png, "jpeg")
     assert media == "image/jpeg" and data[:2] == b"\xff\xd8"
-    data, media = encode_image(png, "keep")
-    assert media == "image/png" and data == png.read_bytes()
+    data, media = encode_image(png, "keep")  # lossless: the decoded pixels again, not the file's bytes
+    assert media == "image/png" and (cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) == img).all()
     assert encode_image(png, "none") is None
 
 

@@ -8,7 +8,7 @@ Entity tree (Z-up world = the ego frame of the first frame; timelines ``frame`` 
     world/ego                               Transform3D per frame (odometry)
     world/ego/vehicle                       ego car mesh (static)
     world/ego/camera                        Transform3D = T_ego_cam
-    world/ego/camera/image                  Pinhole (intrinsics) + EncodedImage
+    world/ego/camera/image                  Pinhole (intrinsics) + EncodedImage (decoded, re-encoded)
     world/ego/camera/image/objects          Boxes2D of the objects' pixel boxes
     world/ego/camera/image/{traffic_lights,signs,skeletons}
     world/ego/road                          road surface between the outer lane lines
@@ -24,41 +24,52 @@ Entity tree (Z-up world = the ego frame of the first frame; timelines ``frame`` 
     world/ego/points/NAME                   point clouds the stages left in ``Frame.files`` (PLY)
     world/ego/traffic_lights[/lamp]         housings coloured by state with labels, the lit lamp
     world/ego/signs                         sign plates with their value
-    debug/STAGE/NAME                        per-stage debug images
+    debug/STAGE/NAME                        per-stage debug images (decoded, re-encoded as PNG)
     events                                  TextLog of the frame's events
     plots/ego_speed                         Scalars
 
 Static assets (meshes, annotation, view coordinates) are logged once; per frame only
 poses and the frame's own data. Entities that had data on the previous frame and have
 none now get an empty batch, so nothing lingers.
+
+Images are decoded and encoded again, never copied into the recording as file bytes, and
+read only from inside the run folder (or the source folder, see
+:class:`~.run_folder.RunFolder`): a file that is not an image is simply not shown.
 """
 
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import subprocess
 import sys
+import tempfile
+import threading
 import time
-from collections import defaultdict
+from collections import defaultdict, deque
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from twin import palette
+from twin.errors import InputError
 
-from .run_folder import (FOLLOW_EYE, LABEL_LIFT, MESH_FOR_SIGN, MeshLibrary, Odometry, RunFolder,
-                         fixture_placement, lamp_cubes, lamp_size, lane_strips, light_label, mat_to_quat_xyzw,
-                         mesh_for, object_label, object_placement, object_size, road_surface,
-                         sign_label, skeleton_segments, velocity_arrow, yaw_quat_xyzw)
+from .run_folder import (FOLLOW_EYE, LABEL_LIFT, MESH_FOR_SIGN, MeshLibrary, Odometry, RunFolder, bind_address,
+                         check_port, fixture_placement, lamp_cubes, lamp_size, lane_strips, light_label,
+                         mat_to_quat_xyzw, mesh_for, object_label, object_placement, object_size, port_open,
+                         read_image, road_surface, server_port, sign_label, skeleton_segments, url_host,
+                         velocity_arrow, yaw_quat_xyzw)
 
 APP_ID = "twin"
 EGO_MESH_OFFSET = (-0.9, 0.0, 0.0)  # the ego car's centre behind the camera, m
 LIGHT_HOUSING_HALF = (0.16, 0.21, 0.56)
 LIGHT_LAMP_OFFSET = {"red": 0.37, "yellow": 0.0, "green": -0.37}  # above the housing centre, m
 SIGN_HALF = (0.03, 0.36, 0.36)
-IMAGE_FORMATS = ("jpeg", "keep", "none")
+IMAGE_FORMATS = ("jpeg", "keep", "none")  # JPEG, lossless PNG of the decoded pixels, no camera images
+WEB_VIEWER_PORT = 9090
+GRPC_PORT = 9876  # rerun's default; replaced by a free port when busy
 
 
 def _rr():
@@ -85,25 +96,27 @@ class RecordingStats:
 
 
 def encode_image(path: Path, image_format: str = "jpeg", quality: int = 85) -> tuple[bytes, str] | None:
-    """Bytes and media type of an image for the recording: JPEG files as they are, other
-    images re-encoded as JPEG (``jpeg``) or kept (``keep``); None for ``none``."""
+    """Bytes and media type of an image for the recording, encoded from its decoded pixels
+    (file bytes are never copied: metadata and trailing data stay out, and a file that is
+    not an image gives None): JPEG at ``quality`` (``jpeg``; images deeper than 8 bits as
+    PNG, lossless), PNG (``keep``: lossless, 16-bit depth kept), None for ``none``."""
     if image_format == "none":
         return None
-    suffix = path.suffix.lower()
-    data = path.read_bytes()
-    if suffix in (".jpg", ".jpeg"):
-        return data, "image/jpeg"
-    if image_format == "keep":
-        return data, "image/png" if suffix == ".png" else None
     import cv2
 
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-    if img is None:
+    img = read_image(path)
+    if img is None or img.size == 0:
         return None
-    if img.dtype != np.uint8:  # 16-bit depth and the like: keep them lossless
-        return data, "image/png" if suffix == ".png" else None
-    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, quality])
-    return (buf.tobytes(), "image/jpeg") if ok else None
+    try:
+        if image_format == "jpeg" and img.dtype == np.uint8:
+            if img.ndim == 3 and img.shape[2] == 4:
+                img = cv2.cvtColor(img, cv2.COLOR_BGRA2BGR)
+            ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, quality])
+            return (buf.tobytes(), "image/jpeg") if ok else None
+        ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    except cv2.error:  # pixel types PNG cannot hold (float TIFF, ...)
+        return None
+    return (buf.tobytes(), "image/png") if ok else None
 
 
 # --------------------------------------------------------------------------- blueprint --
@@ -497,17 +510,39 @@ def debug_names(run: RunFolder, sample: int = 5) -> list[str]:
     return names
 
 
+def _file_mode() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
 def record_run(run_dir: str | Path, out_rrd: str | Path, *, frames_dir: str | None = None,
                image_format: str = "jpeg", limit: int | None = None, play_state: str | None = None,
                panels: str = "collapsed", recording_id: str | None = None) -> RecordingStats:
-    """Write a run folder as a ``.rrd`` recording with its blueprint; returns sizes and times."""
+    """Write a run folder as a ``.rrd`` recording with its blueprint; returns sizes and times.
+    The file is written under a fresh temporary name beside ``out_rrd`` and renamed into
+    place; an output that cannot be written is an InputError."""
     rr = _rr()
     run = RunFolder(run_dir, frames_dir)
     out = Path(out_rrd)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp")
+    if out.is_dir():
+        raise InputError(f"cannot write the recording {out}: it is a folder")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        fd, name = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp")
+    except (FileExistsError, NotADirectoryError):
+        above = next((a for a in out.parents if a.exists()), out.parent)
+        raise InputError(f"cannot write the recording {out}: {above} is not a folder") from None
+    except OSError as e:
+        raise InputError(f"cannot write the recording {out}: {e.strerror or e}") from None
+    tmp = Path(name)
+    done = False
     t0 = time.perf_counter()
     try:
+        try:
+            os.fchmod(fd, _file_mode())  # what open() would give; mkstemp's files are 0600
+        finally:
+            os.close(fd)
         rec = rr.RecordingStream(APP_ID, recording_id=recording_id or f"twin-{run.name}", send_properties=False)
         rec.save(tmp, default_blueprint=blueprint(debug_names(run), play_state=play_state, panels=panels,
                                                   fps=frame_rate(run)))
@@ -524,9 +559,14 @@ def record_run(run_dir: str | Path, out_rrd: str | Path, *, frames_dir: str | No
         rec.flush()
         rec.disconnect()
         del rec
-        os.replace(tmp, out)
+        try:
+            os.replace(tmp, out)
+        except OSError as e:
+            raise InputError(f"cannot write the recording {out}: {e.strerror or e}") from None
+        done = True
     finally:
-        tmp.unlink(missing_ok=True)
+        if not done:
+            tmp.unlink(missing_ok=True)
     seconds = time.perf_counter() - t0
     return RecordingStats(out, w.frames, seconds, t_frames, out.stat().st_size)
 
@@ -560,29 +600,135 @@ def rerun_command() -> list[str]:
     return [exe] if exe else [sys.executable, "-m", "rerun"]
 
 
-def serve_web(rrd: str | Path, *, host: str = "127.0.0.1", web_port: int = 9090, grpc_port: int = 9876,
-              wait: bool = True) -> subprocess.Popen:
-    """Serve a recording with the web viewer of the rerun wheel (``rerun --serve-web``)."""
+def web_viewer_url(host: str, web_port: int, grpc_port: int) -> str:
+    """The address that opens the web viewer on the recording of ``rerun --serve-web``."""
+    from urllib.parse import quote
+
+    h = url_host(host)
+    return f"http://{h}:{web_port}/?url={quote(f'rerun+http://{h}:{grpc_port}/proxy', safe='')}"
+
+
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")
+_LOG_PREFIX = re.compile(r"^\S+Z\s+(?:INFO|WARN|ERROR|DEBUG)\s+\S+:\s*")
+
+
+class _Output(threading.Thread):
+    """Reads a child's output: keeps the last lines (for an error message) and, once
+    ``echo`` is set, passes new lines on to stderr."""
+
+    def __init__(self, stream) -> None:
+        super().__init__(name="twin-rerun-output", daemon=True)
+        self.stream = stream
+        self.lines: deque[str] = deque(maxlen=20)
+        self.echo = False
+
+    def run(self) -> None:
+        for raw in iter(self.stream.readline, b""):
+            line = _ANSI.sub("", raw.decode(errors="replace")).rstrip()
+            if line:
+                self.lines.append(line)
+                if self.echo:
+                    print(line, file=sys.stderr, flush=True)
+
+    def last(self) -> str:
+        for line in reversed(self.lines):
+            if not line.startswith("For more information"):
+                return _LOG_PREFIX.sub("", line)
+        return "no output"
+
+
+def start_web_viewer(rrd: str | Path, *, host: str = "127.0.0.1", web_port: int = WEB_VIEWER_PORT,
+                     grpc_port: int = GRPC_PORT, timeout: float = 60.0) -> subprocess.Popen:
+    """Start ``rerun --serve-web`` on a recording (``host`` an IP address) and return once
+    both its ports listen; InputError (one line, the viewer stopped) if it ends first or
+    does not come up within ``timeout`` s."""
     cmd = rerun_command() + ["--serve-web", str(rrd), "--bind", host, "--web-viewer-port", str(web_port),
                              "--port", str(grpc_port)]
-    proc = subprocess.Popen(cmd)
-    if wait:
-        import signal
+    try:
+        proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    except OSError as e:
+        raise InputError(f"cannot start the Rerun viewer {cmd[0]}: {e.strerror or e}") from None
+    out = _Output(proc.stdout)
+    out.start()
+    end = time.monotonic() + timeout
+    try:
+        while True:
+            if proc.poll() is not None:
+                out.join(2)
+                error = _PortTaken if any("in use" in line for line in out.lines) else InputError
+                raise error(f"the Rerun web viewer did not start (exit status {proc.returncode}): {out.last()}")
+            if port_open(grpc_port, host) and port_open(web_port, host):
+                out.echo = True
+                return proc
+            if time.monotonic() > end:
+                raise InputError(f"the Rerun web viewer did not listen on {url_host(host)}:{web_port} "
+                                 f"within {timeout:.0f} s")
+            time.sleep(0.1)
+    except BaseException:
+        _stop(proc)
+        raise
 
-        previous = signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # stop the server on SIGTERM too
+
+class _PortTaken(InputError):
+    """Another server took a port between its check and the viewer's start."""
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.terminate()
         try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
             proc.wait()
-        except KeyboardInterrupt:
-            pass
-        finally:
-            signal.signal(signal.SIGTERM, previous)
-            if proc.poll() is None:
-                proc.terminate()
-                try:
-                    proc.wait(10)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
+
+
+def wait_web_viewer(proc: subprocess.Popen) -> subprocess.Popen:
+    """Serve until the viewer ends, Ctrl-C or SIGTERM (which stop the viewer)."""
+    import signal
+
+    previous = signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # stop the server on SIGTERM too
+    try:
+        proc.wait()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        _stop(proc)
     return proc
+
+
+def serve_web(rrd: str | Path, *, host: str = "127.0.0.1", web_port: int = WEB_VIEWER_PORT,
+              grpc_port: int = GRPC_PORT, wait: bool = True) -> subprocess.Popen:
+    """Serve a recording with the web viewer of the rerun wheel (``rerun --serve-web``) on
+    ``host`` (a name or an address) and the given ports, or free ones where they are busy
+    (said on stderr); with ``wait``, until interrupted. The process carries the ports used
+    (``proc.ports``: web, gRPC) and the viewer's address (``proc.url``)."""
+    check_port(web_port, "web viewer port")
+    check_port(grpc_port, "Rerun gRPC port")
+    ip = bind_address(host)
+    proc = _start_on_free_ports(rrd, ip, web_port, grpc_port)
+    return wait_web_viewer(proc) if wait else proc
+
+
+def _start_on_free_ports(rrd: str | Path, ip: str, web_port: int, grpc_port: int = GRPC_PORT,
+                         tries: int = 3) -> subprocess.Popen:
+    """:func:`start_web_viewer` on ``web_port`` and ``grpc_port``, or free ones where
+    they are busy (said on stderr), again when another server takes one meanwhile. The
+    process carries ``ports`` (web, gRPC) and ``url``."""
+    for attempt in range(tries):
+        web = server_port(ip, web_port, "web viewer port")
+        grpc = server_port(ip, grpc_port, "Rerun gRPC port", avoid=(web,))
+        try:
+            proc = start_web_viewer(rrd, host=ip, web_port=web, grpc_port=grpc)
+        except _PortTaken:
+            if attempt == tries - 1:
+                raise
+            continue
+        proc.ports = (web, grpc)
+        proc.url = web_viewer_url(ip, web, grpc)
+        return proc
+    raise AssertionError("unreachable")
 
 
 def has_display() -> bool:
@@ -600,23 +746,52 @@ def write_recording_and_print(run_dir: str | Path, out_rrd: str | Path, **kwargs
     return stats.path
 
 
+def _writable(folder: Path) -> bool:
+    """Whether a file can be created in ``folder`` (tried: permission bits do not tell for
+    root, nor for read-only mounts)."""
+    try:
+        fd, name = tempfile.mkstemp(dir=folder, prefix=".twin-write-test.", suffix=".tmp")
+    except OSError:
+        return False
+    os.close(fd)
+    Path(name).unlink(missing_ok=True)
+    return True
+
+
 def view(run_dir: str | Path, *, save: str | Path | None = None, serve: bool = False, host: str = "127.0.0.1",
          port: int | None = None, frames_dir: str | None = None, image_format: str = "jpeg") -> int:
-    """``twin view RUN_DIR --rerun``: write the recording (``--save FILE`` or RUN_DIR/twin.rrd),
-    then serve it to the browser (``--serve``), open the native viewer (with a display),
-    or print the commands that open it."""
-    out = Path(save) if save else Path(run_dir) / "twin.rrd"
-    stats = record_run(run_dir, out, frames_dir=frames_dir, image_format=image_format)
-    print(f"wrote {out}: {stats.frames} frames, {stats.bytes / 2**20:.1f} MiB "
-          f"({stats.kib_per_frame:.1f} KiB/frame), {stats.ms_per_frame:.1f} ms/frame")
-    if serve:
-        web_port = port or 9090
-        print(f"serving the Rerun web viewer at http://{host}:{web_port}  (Ctrl-C to stop)", flush=True)
-        proc = serve_web(out, host=host, web_port=web_port, wait=True)
-        return 0 if proc.returncode in (0, None, -15) else proc.returncode
-    if save is None and has_display():
-        return subprocess.call(rerun_command() + [str(out)])
-    print("open it with:")
-    for line in open_commands(out, run_dir):
-        print(f"  {line}")
-    return 0
+    """``twin view RUN_DIR --rerun``: write the recording (``--save FILE`` or RUN_DIR/twin.rrd;
+    a temporary folder when RUN_DIR is read-only), then serve it to the browser (``--serve``),
+    open the native viewer (with a display), or print the commands that open it."""
+    if serve:  # bad addresses fail before the recording is written
+        check_port(port)
+        ip = bind_address(host)
+    run_dir = Path(run_dir)
+    tmp_dir = None
+    if save:
+        out = Path(save)
+    else:
+        out = run_dir / "twin.rrd"
+        if run_dir.is_dir() and not _writable(run_dir):
+            tmp_dir = Path(tempfile.mkdtemp(prefix="twin-view-"))
+            out = tmp_dir / "twin.rrd"
+            print(f"{run_dir} is read-only: writing the recording to {out}", flush=True)
+    try:
+        stats = record_run(run_dir, out, frames_dir=frames_dir, image_format=image_format)
+        print(f"wrote {out}: {stats.frames} frames, {stats.bytes / 2**20:.1f} MiB "
+              f"({stats.kib_per_frame:.1f} KiB/frame), {stats.ms_per_frame:.1f} ms/frame", flush=True)
+        if serve:
+            proc = _start_on_free_ports(out, ip, port if port is not None else WEB_VIEWER_PORT)
+            print(f"serving the Rerun web viewer at {proc.url}  (Ctrl-C to stop)", flush=True)
+            proc = wait_web_viewer(proc)
+            return 0 if proc.returncode in (0, None, -15) else proc.returncode
+        if save is None and has_display():
+            return subprocess.call(rerun_command() + [str(out)])
+        print("open it with:")
+        for line in open_commands(out, run_dir):
+            print(f"  {line}")
+        tmp_dir = None  # the commands name it: keep it
+        return 0
+    finally:
+        if tmp_dir is not None:
+            shutil.rmtree(tmp_dir, ignore_errors=True)

@@ -2,9 +2,11 @@
 
 The scene JSON is the only contract: this module reads a run folder (``frames/`` written
 by ``twin run``, or the ``truth/`` folder of a ``twin synth`` sequence), resolves image
-paths, integrates the ego's odometry into a world pose, loads the class meshes of
-``assets/meshes`` and turns scene fields into drawable pieces (dashed lane strips, lamp
-cubes, labels, skeletons). Nothing here imports stage code.
+paths (only to files inside the run folder, or the source folder for camera images),
+decodes images, integrates the ego's odometry into a world pose, loads the class meshes
+of ``assets/meshes`` and turns scene fields into drawable pieces (dashed lane strips, lamp
+cubes, labels, skeletons); it also holds the address checks of the viewers' servers.
+Nothing here imports stage code.
 
 Frames: ego frame (x forward, y left, z up, m); the world frame is the ego frame of the
 first frame, Z up, with the ego moved by its logged speed and yaw rate.
@@ -12,10 +14,14 @@ first frame, Z up, with the ego moved by its logged speed and yaw rate.
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 import os
+import socket
 import struct
+import sys
+import time
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -35,8 +41,12 @@ FRAME_DIRS = ("frames", "truth")
 # ------------------------------------------------------------------------ run folder --
 class RunFolder:
     """A run folder: ``RUN/frames/NNNNNN.json`` (or ``RUN/truth/`` of a synthetic
-    sequence, or any ``frames_dir`` inside RUN). Image and debug paths in a frame are
-    absolute or relative to RUN."""
+    sequence, or any ``frames_dir`` inside RUN). Image, debug and side-file paths in a
+    frame are absolute or relative to RUN; they are used only where they resolve (symlinks
+    followed) to a place inside RUN, or, for the camera image, inside the folder of the
+    recorded source (``run.json`` ``config.source.path``: image sources reference their
+    own files). Any other path is ignored, never read, with one warning line on stderr
+    per run."""
 
     def __init__(self, path: str | Path, frames_dir: str | None = None) -> None:
         self.root = Path(path)
@@ -54,6 +64,7 @@ class RunFolder:
         if not self.paths:
             raise InputError(f"no frames in {self.frames_dir}")
         self._cache: dict[int, Frame] = {}
+        self.refused = 0  # paths of frames ignored because they lead outside the run
 
     def __len__(self) -> int:
         return len(self.paths)
@@ -78,20 +89,63 @@ class RunFolder:
         for i, p in enumerate(self.paths):
             yield self._cache.get(i) or (self[i] if keep else load_frame(p))
 
-    def resolve(self, path: str | None) -> Path | None:
-        if not path:
+    @cached_property
+    def real_root(self) -> Path:
+        """The run folder with every symlink resolved."""
+        return self.root.resolve()
+
+    @cached_property
+    def source_root(self) -> Path | None:
+        """The recorded source's folder (``run.json`` ``config.source.path``, as written
+        there, normalised) when it is a folder; None for video files, synthetic samples and runs without run.json."""
+        cfg = self.run_json.get("config")
+        src = cfg.get("source") if isinstance(cfg, dict) else None
+        path = src.get("path") if isinstance(src, dict) else None
+        if not isinstance(path, str) or not path or not Path(path).is_absolute():
+            return None
+        folder = Path(os.path.normpath(path))
+        if folder == Path(folder.anchor) or not folder.is_dir():  # never the file system's root
+            return None
+        return folder
+
+    def resolve(self, path: str | None, *, source: bool = False, what: str = "path") -> Path | None:
+        """The file ``path`` (absolute or relative to RUN) names, symlinks resolved, when it
+        lies inside RUN, or, with ``source``, inside :attr:`source_root`; None otherwise (an
+        existing place outside is reported once per run, see :meth:`_refuse`)."""
+        if not path or not isinstance(path, str):
             return None
         p = Path(path)
-        return p if p.is_absolute() else self.root / p
+        real = _resolved(p if p.is_absolute() else self.root / p)
+        if real is not None:
+            if real.is_relative_to(self.real_root):
+                return real
+            # a source's own files are the user's data: they lie in its folder as named there
+            # (data set layouts link their images in from elsewhere), and are decoded as images
+            if source and self.source_root is not None and p.is_absolute() and \
+                    Path(os.path.normpath(p)).is_relative_to(self.source_root):
+                return real
+            if not real.exists():  # nothing there to read: as a missing file inside the run
+                return None
+        self._refuse(what, path)
+        return None
+
+    def _refuse(self, what: str, path: str) -> None:
+        self.refused += 1
+        if self.refused == 1:
+            where = "the run folder" + (" or the source folder" if what == "image" else "")
+            print(f"twin: warning: {self.root}: ignoring {what} {path!r} and any other path that leads outside "
+                  f"{where}", file=sys.stderr, flush=True)
 
     def image_path(self, frame: Frame) -> Path | None:
-        p = self.resolve(frame.image)
+        """The camera image of a frame: inside RUN (video frames, synthetic folders) or inside
+        the source folder (image sources reference their files by absolute path)."""
+        p = self.resolve(frame.image, source=True, what="image")
         return p if p is not None and p.is_file() else None
 
     def debug_paths(self, frame: Frame) -> dict[str, Path]:
         out = {}
         for name, rel in frame.debug.items():
-            p = self.resolve(rel)
+            p = self.resolve(rel, what="debug image")
             if p is not None and p.is_file():
                 out[name] = p
         return out
@@ -100,7 +154,7 @@ class RunFolder:
         """Side files of the frame (``Frame.files``: e.g. ``stereo/points`` point clouds)."""
         out = {}
         for name, rel in (getattr(frame, "files", None) or {}).items():
-            p = self.resolve(rel)
+            p = self.resolve(rel, what="side file")
             if p is not None and p.is_file():
                 out[name] = p
         return out
@@ -121,13 +175,34 @@ class RunFolder:
     def run_json(self) -> dict:
         p = self.root / "run.json"
         try:
-            return json.loads(p.read_text()) if p.is_file() else {}
-        except json.JSONDecodeError:
+            doc = json.loads(p.read_text()) if p.is_file() else {}
+        except (OSError, ValueError):
             return {}
+        return doc if isinstance(doc, dict) else {}
 
     @property
     def name(self) -> str:
         return self.root.resolve().name
+
+
+def _resolved(path: Path) -> Path | None:
+    try:
+        return path.resolve()
+    except (OSError, RuntimeError, ValueError):  # symlink loops, NUL bytes
+        return None
+
+
+def read_image(path: str | Path, flags: int | None = None) -> np.ndarray | None:
+    """Decoded pixels of an image file (OpenCV's channel order; ``flags`` as for
+    ``cv2.imdecode``, default unchanged depth and channels), None for a file that is not a
+    decodable image. The viewers log and serve only pixels decoded here, never file bytes."""
+    import cv2
+
+    try:
+        data = np.fromfile(str(path), np.uint8)
+        return cv2.imdecode(data, cv2.IMREAD_UNCHANGED if flags is None else flags) if data.size else None
+    except (OSError, ValueError, cv2.error):
+        return None
 
 
 _PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "<i2", "int16": "<i2",
@@ -162,6 +237,88 @@ def read_ply_points(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
     names = v.dtype.names
     rgb = np.column_stack([v["red"], v["green"], v["blue"]]).astype(np.uint8) if "red" in names else None
     return xyz, rgb
+
+
+# ----------------------------------------------------------------- server addresses --
+def check_port(port: int | None, what: str = "--port") -> None:
+    """InputError unless ``port`` is None or a TCP port (1..65535)."""
+    if port is not None and not (isinstance(port, int) and 1 <= port <= 65535):
+        raise InputError(f"{what} must be a port between 1 and 65535, got {port}")
+
+
+def bind_address(host: str) -> str:
+    """The IP address a server for ``host`` (a name or an address) listens on; InputError
+    when it does not resolve."""
+    try:
+        infos = socket.getaddrinfo(host, None, type=socket.SOCK_STREAM)
+    except (OSError, UnicodeError) as e:
+        raise InputError(f"cannot resolve host {host!r}: {getattr(e, 'strerror', None) or e}") from None
+    infos = [i for i in infos if i[0] in (socket.AF_INET, socket.AF_INET6)]
+    if not infos:
+        raise InputError(f"cannot resolve host {host!r} to an IP address")
+    infos.sort(key=lambda i: i[0] != socket.AF_INET)  # IPv4 first, as a browser's "localhost"
+    return infos[0][4][0]
+
+
+def url_host(host: str) -> str:
+    """``host`` as written in a URL (IPv6 addresses in brackets)."""
+    return f"[{host}]" if ":" in host and not host.startswith("[") else host
+
+
+def _family(host: str) -> int:
+    return socket.AF_INET6 if ":" in host else socket.AF_INET
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port that is free on ``host`` now (the OS picks it)."""
+    with socket.socket(_family(host)) as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
+def wait_for_port(port: int, host: str = "127.0.0.1", timeout: float = 30.0) -> bool:
+    """Whether something listens on ``host:port`` within ``timeout`` s."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if port_open(port, host):
+            return True
+        time.sleep(0.1)
+    return False
+
+
+def port_open(port: int, host: str = "127.0.0.1") -> bool:
+    """Whether something listens on ``host:port`` (a wildcard host asks the loopback)."""
+    host = {"0.0.0.0": "127.0.0.1", "::": "::1"}.get(host, host)
+    with socket.socket(_family(host)) as s:
+        s.settimeout(0.5)
+        return s.connect_ex((host, port)) == 0
+
+
+def server_port(host: str, port: int, what: str = "port", avoid: tuple[int, ...] = ()) -> int:
+    """``port`` when a server can listen on it at ``host`` (an IP address, see
+    :func:`bind_address`) now, else a free port, said in one line on stderr. InputError for
+    a port outside 1..65535 or an address this machine cannot listen on."""
+    check_port(port, what)
+    err = None
+    if port not in avoid:
+        with socket.socket(_family(host)) as s:
+            # as the servers do (asyncio, Rust's std): a port in TIME_WAIT counts as free
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                s.bind((host, port))
+                return port
+            except OverflowError as e:
+                raise InputError(f"{what} must be a port between 1 and 65535, got {port}") from e
+            except OSError as e:
+                err = e
+        if err.errno != errno.EADDRINUSE:
+            raise InputError(f"cannot listen on {url_host(host)}:{port}: {err.strerror or err}")
+    new = free_port(host)
+    while new in avoid:
+        new = free_port(host)
+    reason = "is busy" if err is not None else "is taken by another server of this viewer"
+    print(f"twin: {what} {port} on {host} {reason}; using {new} instead", file=sys.stderr, flush=True)
+    return new
 
 
 # ---------------------------------------------------------------------- ego odometry --

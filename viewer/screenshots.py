@@ -24,7 +24,6 @@ import contextlib
 import math
 import os
 import shutil
-import socket
 import subprocess
 import sys
 import tempfile
@@ -38,7 +37,7 @@ import numpy as np
 from twin import palette
 from twin.vocab import MOTOR_VEHICLES
 
-from .run_folder import lane_strips, skeleton_segments
+from .run_folder import free_port, lane_strips, skeleton_segments, wait_for_port  # free_port: tests, benchmarks
 
 # ========================================================================= sample run ==
 FPS = 10.0
@@ -394,23 +393,6 @@ def _bev(frame, s_ego, scale: float = 4.0) -> np.ndarray:
 CHROMIUM_FLAGS = ("--headless", "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
                   "--disable-background-networking", "--disable-component-update", "--disable-sync",
                   "--no-first-run", "--hide-scrollbars", "--mute-audio", "--disable-dev-shm-usage")
-
-
-def free_port(host: str = "127.0.0.1") -> int:
-    with socket.socket() as s:
-        s.bind((host, 0))
-        return s.getsockname()[1]
-
-
-def wait_for_port(port: int, host: str = "127.0.0.1", timeout: float = 30.0) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        with socket.socket() as s:
-            s.settimeout(0.5)
-            if s.connect_ex((host, port)) == 0:
-                return True
-        time.sleep(0.1)
-    return False
 
 
 def chromium_paths() -> tuple[str | None, str | None]:

@@ -12,7 +12,9 @@ toggles, the camera image, and an info panel for the object last clicked.
 
 Updates are differential: each track keeps its scene nodes and gets only what changed
 (pose, size, label text, lamp visibility); batched layers (lanes, arrows, skeletons) send
-one array each. The server binds 127.0.0.1 unless told otherwise.
+one array each. The server binds 127.0.0.1 unless told otherwise; a port outside
+1..65535 or a host that does not resolve is an InputError, a busy port is replaced by a
+free one (said on stderr), and :attr:`ViserTwin.url` is the address really served.
 """
 
 from __future__ import annotations
@@ -29,9 +31,10 @@ from twin import palette
 from twin.vocab import MOTOR_VEHICLES
 
 from .run_folder import (FOLLOW_EYE, LABEL_LIFT, LAMP_SLOTS, MESH_FOR_CLASS, MESH_FOR_SIGN, EgoPose, MeshLibrary,
-                         RunFolder, ego_poses, fixture_placement, lamp_offsets, lamp_size, lamps_lit, lane_strips,
-                         light_label, mat_to_quat_xyzw, object_info, object_label, object_size,
-                         ribbon, road_surface, sign_label, skeleton_segments, velocity_arrow, yaw_quat_wxyz)
+                         RunFolder, bind_address, check_port, ego_poses, fixture_placement, lamp_offsets, lamp_size,
+                         lamps_lit, lane_strips, light_label, mat_to_quat_xyzw, object_info, object_label,
+                         object_size, read_image, ribbon, road_surface, server_port, sign_label, skeleton_segments,
+                         url_host, velocity_arrow, yaw_quat_wxyz)
 
 LAYERS = ("road & lanes", "objects", "labels", "velocity", "lamps", "traffic lights", "signs", "skeletons",
           "point clouds", "camera image")
@@ -101,11 +104,14 @@ class ViserTwin:
                  camera_image: bool = True) -> None:
         import viser
 
+        check_port(port)  # viser's server thread would die on it and leave the caller waiting
+        ip = bind_address(host)  # likewise for a host that does not resolve
         self.run = run if isinstance(run, RunFolder) else RunFolder(run, frames_dir)
         self.frames = list(self.run)
         self.poses = ego_poses(self.frames)
         self.meshes = meshes if meshes is not None else MeshLibrary()
-        self.server = viser.ViserServer(host=host, port=port, label="twin", verbose=verbose)
+        port = server_port(ip, port, "Viser port")  # a busy port: a free one, said so
+        self.server = viser.ViserServer(host=ip, port=port, label="twin", verbose=verbose)
         self.scene = self.server.scene
         self._glb: dict[tuple, bytes] = {}
         self._tracks: dict[str, _Track] = {}
@@ -130,7 +136,7 @@ class ViserTwin:
     # -- setup -----------------------------------------------------------------------
     @property
     def url(self) -> str:
-        return f"http://{self.server.get_host()}:{self.server.get_port()}"
+        return f"http://{url_host(self.server.get_host())}:{self.server.get_port()}"
 
     def _glb_for(self, mesh_name: str, tint=None, signal: str | None = None) -> bytes | None:
         key = (mesh_name, tint, signal)
@@ -334,8 +340,8 @@ class ViserTwin:
             return
         import cv2
 
-        img = cv2.imread(str(path), cv2.IMREAD_REDUCED_COLOR_2)
-        if img is not None:
+        img = read_image(path, cv2.IMREAD_REDUCED_COLOR_2)  # decoded pixels only: not an image, not shown
+        if img is not None and img.size:
             self.image.image = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
             self.updates += 1
 
