@@ -28,7 +28,7 @@ def main(argv: list[str] | None = None) -> int:
     import cv2
     import numpy as np
 
-    from twin.eval.lanes import _stage, tusimple_camera
+    from twin.eval.lanes import lane_stage, tusimple_camera
     from twin.sources import list_images, read_image
     from twin.stage import Context
 
@@ -44,7 +44,7 @@ def main(argv: list[str] | None = None) -> int:
     folder = root / "image" if (root / "image").is_dir() else root
     images = [read_image(p) for p in list_images(folder)]
     cams = [tusimple_camera(im, 1000.0, 1.5)[0] for im in images]
-    stages = [_stage(args.set, track=True) for _ in images]  # one camera each
+    stages = [lane_stage(args.set, track=True) for _ in images]  # one camera each
     for st, im, cam in zip(stages, images, cams):  # build the per-camera tables
         st.detect(im, cam)
 

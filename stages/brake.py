@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from twin.stage import Context, Stage, StageConfig
+from twin.stage import Context, Stage, StageConfig, option
 from twin.vocab import VEHICLES
 
 from .lamp_signals import (LAMP_BGR, BlinkConfig, LampHistory, classify_indicator, faces_camera, lamp_energy,
@@ -39,24 +39,24 @@ from .lamp_signals import (LAMP_BGR, BlinkConfig, LampHistory, classify_indicato
 
 @dataclass
 class BrakeConfig(StageConfig):
-    y_floor: float = 90.0  # Y levels: lit red pixels are at least this bright ...
-    y_factor: float = 0.8  # ... and at least this share of the median Y of the vehicle's red pixels
-    cr_min: float = 20.0  # Cr above neutral (128) of a red pixel ...
-    red_hue: float = 1.5  # ... and above this multiple of its blue deficit (orange and amber are not red)
-    paint_share: float = 0.3  # the body between the lamps is red paint when this share of it is red ...
-    paint_margin: float = 1.2  # ... and then lit lamps must be this much brighter than that paint
-    steady_window: float = 0.0  # s: judge the ratio's minimum over this window (glints)
-    blink_steady: float = 0.45  # s: with blinking lamps the ratio is judged by its minimum over this
-    baseline_prior: float = 0.02  # ratio of lamps off, for a track first seen with lit-looking lamps
-    lit_ratio: float = 0.1  # a first ratio this high is taken as lit (its baseline is the prior)
-    baseline_up_off: float = 0.2  # per frame: how fast the baseline follows the ratio while off
-    baseline_up_on: float = 0.005  # ... and while on (slow creep)
-    on_delta: float = 0.05  # ratio above the baseline that switches the brake on
-    on_factor: float = 1.5  # ... and at least this multiple of the baseline
-    off_delta: float = 0.025  # below this above the baseline it switches off again
-    min_height: float = 12.0  # px: smaller boxes are "unknown"
-    min_visible: float = 0.5  # share of the lamp regions not hidden by nearer objects to measure
-    max_age: int = 10  # frames a track's lamp memory is kept without the track
+    y_floor: float = option(90.0, 0, 255)  # Y levels: lit red pixels are at least this bright ...
+    y_factor: float = option(0.8, 0, 1)  # ... and at least this share of the median Y of the vehicle's red pixels
+    cr_min: float = option(20.0, 0, 127)  # Cr above neutral (128) of a red pixel ...
+    red_hue: float = option(1.5, 0)  # ... and above this multiple of its blue deficit (orange and amber are not red)
+    paint_share: float = option(0.3, 0, 1)  # the body between the lamps is red paint when this share of it is red ...
+    paint_margin: float = option(1.2, 0)  # ... and then lit lamps must be this much brighter than that paint
+    steady_window: float = option(0.0, 0)  # s: judge the ratio's minimum over this window (glints)
+    blink_steady: float = option(0.45, 0)  # s: with blinking lamps the ratio is judged by its minimum over this
+    baseline_prior: float = option(0.02, 0, 1)  # ratio of lamps off, for a track first seen with lit-looking lamps
+    lit_ratio: float = option(0.1, 0, 1)  # a first ratio this high is taken as lit (its baseline is the prior)
+    baseline_up_off: float = option(0.2, 0, 1)  # per frame: how fast the baseline follows the ratio while off
+    baseline_up_on: float = option(0.005, 0, 1)  # ... and while on (slow creep)
+    on_delta: float = option(0.05, 0, 1)  # ratio above the baseline that switches the brake on
+    on_factor: float = option(1.5, 0)  # ... and at least this multiple of the baseline
+    off_delta: float = option(0.025, 0, 1)  # below this above the baseline it switches off again
+    min_height: float = option(12.0, 0)  # px: smaller boxes are "unknown"
+    min_visible: float = option(0.5, 0, 1)  # share of the lamp regions not hidden by nearer objects to measure
+    max_age: int = option(10, 0)  # frames a track's lamp memory is kept without the track
 
 
 def brake_pixels(ycc: np.ndarray, y_thresh: float, cr_min: float, red_hue: float = 1.5) -> np.ndarray:

@@ -18,7 +18,7 @@ import numpy as np
 from twin.errors import InputError
 from twin.kitti import KITTI_TO_TWIN, read_object_labels, read_tracking_labels
 from twin.objects import Objects, box_containment, box_dict, box_iou
-from twin.stage import Context, Stage, StageConfig
+from twin.stage import Context, Stage, StageConfig, option
 from twin.vocab import COCO_TO_TWIN, PART_PRONE, VEHICLES
 
 from .draw import draw_boxes
@@ -30,16 +30,16 @@ class DetectConfig(StageConfig):
     model: str = ""  # yolo: path of an Ultralytics-style ONNX export; nanodet: optional override
     boxes: str = ""  # files: KITTI label_2 folder, label_02/NNNN.txt file, or JSONL
     names: str = ""  # yolo: comma-separated class names when the model carries none
-    score_threshold: float = 0.35
-    iou: float = 0.5
+    score_threshold: float = option(0.35, 0, 1)
+    iou: float = option(0.5, 0, 1)
     keep_other: bool = False  # keep COCO classes outside the twin's (as cls "other")
-    tile_overlap: float = 0.25  # nanodet: overlap of the tiles that cover wide frames
-    tile_aspect: float = 1.35  # nanodet: tile width over height (3 tiles for 1242x375 instead of 5)
+    tile_overlap: float = option(0.25, 0, lt=1)  # nanodet: overlap of the tiles that cover wide frames
+    tile_aspect: float = option(1.35, 1)  # nanodet: tile width over height (3 tiles for 1242x375 instead of 5)
     full_frame: bool = False  # nanodet: one more squashed pass over the whole frame (large near objects)
-    min_height: float = 8.0  # px; smaller boxes are noise at any range that matters
+    min_height: float = option(8.0, 0)  # px; smaller boxes are noise at any range that matters
     drop_parts: bool = True  # drop people / bikes that are part of a vehicle's box (see drop_vehicle_parts)
     confirm_people: bool = True  # nanodet: a second network (CenterNet) re-checks unsure people (confirm_people)
-    confirm_below: float = 0.6  # ... those scored under this
+    confirm_below: float = option(0.6, 0, 1)  # ... those scored under this
 
 
 def drop_vehicle_parts(det: Objects, share: float = 0.85, slack: float = 0.05) -> Objects:

@@ -34,7 +34,7 @@ import numpy as np
 from twin.calib import Calibration
 from twin.errors import InputError
 from twin.geometry import Camera
-from twin.stage import Context, Stage, StageConfig
+from twin.stage import Context, Stage, StageConfig, option
 
 from twin.flowfield import EgoMotion, grey, grid_points, sample_flow
 
@@ -45,13 +45,13 @@ LK = dict(winSize=(21, 21), maxLevel=4, criteria=(cv2.TERM_CRITERIA_EPS | cv2.TE
 class EgoConfig(StageConfig):
     method: str = "auto"  # auto (stereo when the source has a right image, else flow) | stereo | flow
     force: bool = False  # estimate even when the source gives the ego motion
-    max_features: int = 600  # flow method without the flow stage: road corners tracked
-    cell: int = 24  # px at 1242 px image width (KITTI), in proportion at others: one feature per cell (stereo)
-    quality: float = 0.02  # corner strength relative to the image's strongest (99th percentile)
-    max_depth: float = 60.0  # m: farther stereo points are left out
-    reprojection: float = 1.0  # px, PnP RANSAC threshold
-    min_inliers: int = 20
-    road_range: float = 25.0  # m: road points farther away are left out (flow method)
+    max_features: int = option(600, 1)  # flow method without the flow stage: road corners tracked
+    cell: int = option(24, 1)  # px at 1242 px image width (KITTI), in proportion at others: one feature per cell (stereo)
+    quality: float = option(0.02, 0, 1)  # corner strength relative to the image's strongest (99th percentile)
+    max_depth: float = option(60.0, gt=0)  # m: farther stereo points are left out
+    reprojection: float = option(1.0, gt=0)  # px, PnP RANSAC threshold
+    min_inliers: int = option(20, 4)  # (PnP needs 4 points)
+    road_range: float = option(25.0, gt=0)  # m: road points farther away are left out (flow method)
 
 
 @dataclass

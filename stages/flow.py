@@ -41,7 +41,7 @@ import numpy as np
 
 from twin.errors import InputError
 from twin.flowfield import EgoFlow, FlowResult, grey, grid_points, sample_flow, upsample
-from twin.stage import Context, Stage, StageConfig
+from twin.stage import Context, Stage, StageConfig, option
 
 METHODS = ("dis", "farneback")
 DIS_PRESETS = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
@@ -51,16 +51,16 @@ DIS_PRESETS = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DI
 @dataclass
 class FlowConfig(StageConfig):
     method: str = "dis"  # dis | farneback
-    scale: float = 0.5  # flow resolution relative to the image
+    scale: float = option(0.5, gt=0, hi=1)  # flow resolution relative to the image
     dis_preset: str = "fast"  # ultrafast | fast | medium
-    stride: int = 0  # px between sampled flow vectors (full resolution); 0: about max_points over the image
-    max_points: int = 600  # sampled flow vectors when stride is 0 (DBSCAN's cost grows fast with them)
-    min_flow: float = 0.3  # ε, px: shorter vectors are not clustered
-    eps: float = 0.6  # DBSCAN radius in flow px
-    min_samples: int = 6  # DBSCAN: total weight a core point needs in its neighbourhood
-    position_scale: float = 1.0 / 60.0  # flow px per image px in the clustering features
-    centre_sigma: float = 0.5  # centre weighting: Gaussian sigma as a fraction of width / height
-    sampson_threshold: float = 1.0  # px²: MAGSAC threshold of the fundamental-matrix fit
+    stride: int = option(0, 0)  # px between sampled flow vectors (full resolution); 0: about max_points over the image
+    max_points: int = option(600, 1)  # sampled flow vectors when stride is 0 (DBSCAN's cost grows fast with them)
+    min_flow: float = option(0.3, 0)  # ε, px: shorter vectors are not clustered
+    eps: float = option(0.6, gt=0)  # DBSCAN radius in flow px
+    min_samples: int = option(6, 1)  # DBSCAN: total weight a core point needs in its neighbourhood
+    position_scale: float = option(1.0 / 60.0, 0)  # flow px per image px in the clustering features
+    centre_sigma: float = option(0.5, gt=0)  # centre weighting: Gaussian sigma as a fraction of width / height
+    sampson_threshold: float = option(1.0, gt=0)  # px²: MAGSAC threshold of the fundamental-matrix fit
 
 
 # ----------------------------------------------------------------------------- flow

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from twin.stage import Context, Stage, StageConfig
+from twin.stage import Context, Stage, StageConfig, option
 from twin.vocab import VEHICLES
 
 from .lamp_signals import (LAMP_BGR, NO_BLINK, BlinkConfig, LampHistory, classify_indicator, faces_camera, lamp_energy,
@@ -21,12 +21,12 @@ from .lamp_signals import (LAMP_BGR, NO_BLINK, BlinkConfig, LampHistory, classif
 
 @dataclass
 class IndicatorConfig(BlinkConfig, StageConfig):
-    min_history: float = 0.8  # s of a track before it gets a decision (else "unknown")
-    hold: float = 0.4  # s a blink decision is held when the evidence dips
-    box_alpha: float = 1.0  # weight of the new box in the track's smoothed box (1: no smoothing)
-    pad: float = 0.0  # side lamp regions reach this share of the width past the box
-    min_height: float = 12.0
-    max_age: int = 10
+    min_history: float = option(0.8, 0)  # s of a track before it gets a decision (else "unknown")
+    hold: float = option(0.4, 0)  # s a blink decision is held when the evidence dips
+    box_alpha: float = option(1.0, gt=0, hi=1)  # weight of the new box in the track's smoothed box (1: no smoothing)
+    pad: float = option(0.0, 0, 1)  # side lamp regions reach this share of the width past the box
+    min_height: float = option(12.0, 0)  # px: smaller boxes are "unknown"
+    max_age: int = option(10, 0)  # frames a track's lamp memory is kept without the track
 
 
 class Indicator(Stage):

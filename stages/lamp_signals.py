@@ -30,6 +30,7 @@ import cv2
 import numpy as np
 
 from twin.objects import BOX_KEYS, box_array, rows
+from twin.stage import option
 from twin.vocab import VEHICLES
 
 # fractions of the box: (x0, x1, y0, y1)
@@ -114,15 +115,15 @@ class BlinkConfig:
     """How blinking lamps are told (turn signals, hazard lights): the indicator stage's
     settings, which the brake stage uses too, to keep blinking lamps from reading as braking."""
 
-    window: float = 2.0  # s of lamp history analysed
-    f_min: float = 1.0  # Hz, blink band (turn signals flash 60-120 times a minute, up to 150)
-    f_max: float = 2.5
-    f_step: float = 0.05
-    r2_min: float = 0.6  # share of the detrended variance the best sinusoid explains
-    amp_min: float = 0.6  # absolute amplitude of the lamp energy (Cr·Y units / 255)
-    amp_rel: float = 0.08  # ... and relative to the lamp energy's level
-    min_cycles: float = 1.2  # cycles of the fitted frequency the history must span
-    max_phase: float = 1.0  # rad: both sides blinking within this phase are a hazard warning
+    window: float = option(2.0, gt=0)  # s of lamp history analysed
+    f_min: float = option(1.0, gt=0)  # Hz, blink band (turn signals flash 60-120 times a minute, up to 150)
+    f_max: float = option(2.5, gt=0)
+    f_step: float = option(0.05, gt=0)  # Hz between the frequencies tried
+    r2_min: float = option(0.6, 0, 1)  # share of the detrended variance the best sinusoid explains
+    amp_min: float = option(0.6, 0)  # absolute amplitude of the lamp energy (Cr·Y units / 255)
+    amp_rel: float = option(0.08, 0)  # ... and relative to the lamp energy's level
+    min_cycles: float = option(1.2, 0)  # cycles of the fitted frequency the history must span
+    max_phase: float = option(1.0, 0, math.pi)  # rad: both sides blinking within this phase are a hazard warning
 
 
 def lamp_energy(image: np.ndarray, rect: tuple[int, int, int, int], occluders: list | None = None,

@@ -36,7 +36,7 @@ import numpy as np
 
 from twin.errors import InputError
 from twin.geometry import BevGrid, Camera
-from twin.stage import Context, Stage, StageConfig
+from twin.stage import Context, Stage, StageConfig, option
 
 from . import lanes_geometry as lg
 
@@ -48,20 +48,20 @@ class LaneConfig(StageConfig):
     onnx_size: str = ""  # WxH network input where the model's is dynamic
     onnx_mean: str = "0,0,0"  # RGB, after /255
     onnx_std: str = "1,1,1"
-    onnx_threshold: float = 0.5
-    scale: float = 0.5  # working resolution of the mask
-    x_min: float = 3.0  # nearest ground seen (raise it above a visible bonnet), m
-    x_max: float = 60.0  # farthest ground searched for paint, m
-    y_half: float = 10.0  # lateral half width of the road region, m
-    paint_width: float = 0.15  # lane paint width, m
-    white_contrast: float = 10.0  # HLS lightness above both sides (0-255)
-    white_ratio: float = 0.10
-    yellow_hue_min: float = 15.0  # OpenCV hue (0-180)
-    yellow_hue_max: float = 35.0
-    yellow_min_saturation: float = 70.0
-    min_support: float = 0.12  # share of the visible range with paint
-    max_per_side: int = 2  # lines reported each side of the ego (0 = all)
-    style_x_max: float = 30.0  # paint/gap pattern read up to this distance, m
+    onnx_threshold: float = option(0.5, 0, 1)
+    scale: float = option(0.5, 0.1, 1)  # working resolution of the mask
+    x_min: float = option(3.0, gt=0)  # nearest ground seen (raise it above a visible bonnet), m
+    x_max: float = option(60.0, gt=0)  # farthest ground searched for paint, m
+    y_half: float = option(10.0, gt=0)  # lateral half width of the road region, m
+    paint_width: float = option(0.15, gt=0)  # lane paint width, m
+    white_contrast: float = option(10.0, 0, 255)  # HLS lightness above both sides (0-255)
+    white_ratio: float = option(0.10, 0, 1)  # ... and this share of the brighter side
+    yellow_hue_min: float = option(15.0, 0, 180)  # OpenCV hue (0-180)
+    yellow_hue_max: float = option(35.0, 0, 180)
+    yellow_min_saturation: float = option(70.0, 0, 255)
+    min_support: float = option(0.12, 0, 1)  # share of the visible range with paint
+    max_per_side: int = option(2, 0)  # lines reported each side of the ego (0 = all)
+    style_x_max: float = option(30.0, gt=0)  # paint/gap pattern read up to this distance, m
     track: bool = True  # keep ids and smooth lanes across frames
 
 
@@ -270,8 +270,8 @@ class Lanes(Stage):
         else:
             report = []
             for i, f in enumerate(det.fits):
-                report.append(lg._track_from(f, i, f.coeffs, 1, 0))
-        lanes = [self._lane_doc(t) for t in report]
+                report.append(lg.track_from(f, i, f.coeffs, 1, 0))
+        lanes = [self.lane_doc(t) for t in report]
         k = camera.intrinsics
         # drawn only when the run saves debug images
         ctx.debug("mask", lambda: cv2.resize(det.mask, (k.width, k.height), interpolation=cv2.INTER_NEAREST))
@@ -279,7 +279,7 @@ class Lanes(Stage):
         ctx.debug("overlay", lambda: draw_overlay(image, camera, lanes))
         return {"lanes": lanes}
 
-    def _lane_doc(self, t: dict) -> dict:
+    def lane_doc(self, t: dict) -> dict:
         c = np.asarray(t["coeffs"], np.float64)
         x0 = max(self.config.x_min, float(t["x_start"]))
         x1 = max(x0 + 1.0, float(t["x_end"]))

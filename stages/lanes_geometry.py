@@ -804,10 +804,10 @@ def track_lanes(tracks: list[dict], fits: list[LaneFit], next_id: int, tp: Track
         f_used.add(fi)
         t, f = tracks[ti], fits[fi]
         c = tp.alpha * np.asarray(f.coeffs) + (1 - tp.alpha) * np.asarray(t["coeffs"])
-        new_tracks.append(_track_from(f, t["id"], c, t["hits"] + 1, 0))
+        new_tracks.append(track_from(f, t["id"], c, t["hits"] + 1, 0))
     for fi, f in enumerate(fits):
         if fi not in f_used:
-            new_tracks.append(_track_from(f, next_id, np.asarray(f.coeffs), 1, 0))
+            new_tracks.append(track_from(f, next_id, np.asarray(f.coeffs), 1, 0))
             next_id += 1
     for ti, t in enumerate(tracks):
         if ti not in t_used and t["misses"] + 1 <= tp.keep:
@@ -817,7 +817,7 @@ def track_lanes(tracks: list[dict], fits: list[LaneFit], next_id: int, tp: Track
     return new_tracks, next_id, report
 
 
-def _track_from(f: LaneFit, tid: int, coeffs: np.ndarray, hits: int, misses: int) -> dict:
+def track_from(f: LaneFit, tid: int, coeffs: np.ndarray, hits: int, misses: int) -> dict:
     return {"id": int(tid), "coeffs": [float(c) for c in coeffs], "x_start": float(f.x_start),
             "x_end": float(f.x_end), "color": f.color, "style": f.style, "side": f.side,
             "confidence": float(f.confidence), "hits": int(hits), "misses": int(misses)}

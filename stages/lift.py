@@ -17,7 +17,7 @@ import numpy as np
 
 from twin.lifting import height_sigmas, lift_ground, lift_mounted, size_priors
 from twin.objects import rows
-from twin.stage import Context, Stage, StageConfig
+from twin.stage import Context, Stage, StageConfig, option
 from twin.vocab import MOUNTING
 
 from .draw import bev_view, draw_boxes
@@ -25,11 +25,11 @@ from .draw import bev_view, draw_boxes
 
 @dataclass
 class LiftConfig(StageConfig):
-    horizon_margin: float = 4.0  # px below the horizon where ground projection starts to count
-    pitch_sigma: float = 0.015  # rad, road pitch relative to the calibrated plane (1-sigma)
+    horizon_margin: float = option(4.0, 0)  # px below the horizon where ground projection starts to count
+    pitch_sigma: float = option(0.015, 0)  # rad, road pitch relative to the calibrated plane (1-sigma)
     refine_size: bool = True  # scale the class prior's height/width from the box at its range
-    light_height: float = MOUNTING["traffic_light"][0]
-    sign_height: float = MOUNTING["sign"][0]
+    light_height: float = option(MOUNTING["traffic_light"][0], gt=0)  # m above the road
+    sign_height: float = option(MOUNTING["sign"][0], gt=0)
 
 
 def _vec(a: np.ndarray) -> list[float]:

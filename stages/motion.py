@@ -77,7 +77,7 @@ from twin.geometry import Camera
 from twin.lifting import height_sigmas, measurement_cov
 from twin.objects import Objects, box_intersection, boxes_of, rows
 from twin.products import StereoResult
-from twin.stage import Context, Stage, StageConfig
+from twin.stage import Context, Stage, StageConfig, option
 from twin.vocab import HEIGHT_SIGMA, MOTOR_VEHICLES, SLOW_ROAD_USERS
 
 from .box_depth import box_statistic_sigma, gated_box_depths, surface_depth
@@ -86,31 +86,31 @@ from .box_flow import BoxMotion, box_motion, box_tracks
 
 @dataclass
 class MotionConfig(StageConfig):
-    window: float = 1.0  # s of history in the velocity fit
-    slow_window: float = 2.0  # s for people and bikes: two strides, over which a gait's sway averages out
-    min_measurements: int = 3  # positions before a track without flow evidence gets a state
-    vehicle_on: float = 2.0  # m/s: a vehicle at rest turns moving above this ...
-    vehicle_off: float = 1.4  # ... and a moving one comes to rest below this
-    slow_on: float = 0.7  # the same for people and bikes
-    slow_off: float = 0.45
-    sigmas_on: float = 2.0  # significance of the speed to turn moving
-    sigmas_off: float = 1.0  # ... below which a moving track comes to rest
-    range_sigma: float = 0.05  # relative range noise of lifted positions, frame to frame (as the tracker's)
-    scale_sigma: float = 0.06  # relative range error common to a track's positions and flow depths (size prior)
-    scale_near: float = 0.35  # a car at rest may read this much too near (a van, taller than the prior) ...
-    scale_far: float = 0.1  # ... or this much too far (lower) before it can turn moving
+    window: float = option(1.0, gt=0)  # s of history in the velocity fit
+    slow_window: float = option(2.0, gt=0)  # s for people and bikes: two strides, over which a gait's sway averages out
+    min_measurements: int = option(3, 1)  # positions before a track without flow evidence gets a state
+    vehicle_on: float = option(2.0, 0)  # m/s: a vehicle at rest turns moving above this ...
+    vehicle_off: float = option(1.4, 0)  # ... and a moving one comes to rest below this
+    slow_on: float = option(0.7, 0)  # the same for people and bikes
+    slow_off: float = option(0.45, 0)
+    sigmas_on: float = option(2.0, 0)  # significance of the speed to turn moving
+    sigmas_off: float = option(1.0, 0)  # ... below which a moving track comes to rest
+    range_sigma: float = option(0.05, 0)  # relative range noise of lifted positions, frame to frame (as the tracker's)
+    scale_sigma: float = option(0.06, gt=0)  # relative range error common to a track's positions and flow depths (size prior)
+    scale_near: float = option(0.35, 0, lt=1)  # a car at rest may read this much too near (a van, taller than the prior) ...
+    scale_far: float = option(0.1, 0)  # ... or this much too far (lower) before it can turn moving
     use_flow: bool = True  # use the flow stage's residual flow when it ran
-    flow_gate: float = 3.0  # Mahalanobis distance beyond which a flow velocity contradicts the track
-    flow_rel_sigma: float = 0.3  # relative error of flow displacements (depth, shape, textureless bodies)
-    flow_correlation: float = 0.5  # correlation of a track's flow velocity errors from frame to frame
+    flow_gate: float = option(3.0, gt=0)  # Mahalanobis distance beyond which a flow velocity contradicts the track
+    flow_rel_sigma: float = option(0.3, 0)  # relative error of flow displacements (depth, shape, textureless bodies)
+    flow_correlation: float = option(0.5, 0, 1)  # correlation of a track's flow velocity errors from frame to frame
     box_tracks: bool = True  # flow from Lucas-Kanade tracks of the box's corners (dense flow where too few)
     use_stereo: bool = True  # measure each track's range scale against stereo box depths (when stereo ran)
-    scale_window: float = 2.0  # s of lifted-over-stereo depth ratios in a track's scale estimate
-    scale_correlation: float = 0.6  # lag-1 correlation of those ratios' errors (measured 0.4-0.6 on synthetic)
-    stereo_scale_floor: float = 0.03  # relative error of a stereo box depth no window averages (which surface)
-    max_gap: float = 1.0  # s: history older than this when a track reappears is dropped
-    ego_hold: float = 0.3  # s: frames without ego motion this soon after the last keep its motion
-    prior_dof: float = 4.0  # weight (degrees of freedom) of the nominal noise against the fit's residuals
+    scale_window: float = option(2.0, gt=0)  # s of lifted-over-stereo depth ratios in a track's scale estimate
+    scale_correlation: float = option(0.6, 0, 1)  # lag-1 correlation of those ratios' errors (measured 0.4-0.6 on synthetic)
+    stereo_scale_floor: float = option(0.03, 0)  # relative error of a stereo box depth no window averages (which surface)
+    max_gap: float = option(1.0, 0)  # s: history older than this when a track reappears is dropped
+    ego_hold: float = option(0.3, 0)  # s: frames without ego motion this soon after the last keep its motion
+    prior_dof: float = option(4.0, gt=0)  # weight (degrees of freedom) of the nominal noise against the fit's residuals
 
 
 @dataclass

@@ -40,7 +40,7 @@ from twin.io import ply_bytes
 from twin.lifting import height_sigmas, lift_ground, size_priors
 from twin.objects import Objects, rows
 from twin.products import StereoResult
-from twin.stage import Context, Stage, StageConfig
+from twin.stage import Context, Stage, StageConfig, option
 from twin.vocab import VEHICLES
 
 from .box_depth import draw_box_samples, fit_rectangle, gated_box_depths, near_face_depth, pixel_point, sample_box
@@ -51,30 +51,30 @@ MODES = {"sgbm": cv2.STEREO_SGBM_MODE_SGBM, "hh": cv2.STEREO_SGBM_MODE_HH,
 
 @dataclass
 class StereoConfig(StageConfig):
-    scale: float = 0.5  # matching resolution relative to the image (1 = full)
-    num_disparities: int = 128  # search range in full-resolution px (rounded up to 16 when matching)
-    block_size: int = 5  # matched block side, px at matching resolution (odd)
-    p1: int = 8  # SGBM smoothness penalties, multiplied by block_size²
-    p2: int = 32
-    uniqueness: int = 10  # % margin of the best cost over the second best
-    disp12_max_diff: int = 1  # left-right consistency tolerance, matching px (-1: off)
-    speckle_window: int = 100  # largest speckle removed, px at matching resolution (0: off)
-    speckle_range: int = 2  # disparity step inside one component, matching px
-    pre_filter_cap: int = 63
-    mode: str = "sgbm3way"  # sgbm, hh, sgbm3way, hh4
+    scale: float = option(0.5, gt=0, hi=1)  # matching resolution relative to the image (1 = full)
+    num_disparities: int = option(128, 16)  # search range in full-resolution px (rounded up to 16 when matching)
+    block_size: int = option(5, 1, odd=True)  # matched block side, px at matching resolution (odd)
+    p1: int = option(8, 1)  # SGBM smoothness penalties, multiplied by block_size²
+    p2: int = option(32, 1)
+    uniqueness: int = option(10, 0, 100)  # % margin of the best cost over the second best
+    disp12_max_diff: int = option(1, -1)  # left-right consistency tolerance, matching px (-1: off)
+    speckle_window: int = option(100, 0)  # largest speckle removed, px at matching resolution (0: off)
+    speckle_range: int = option(2, 0)  # disparity step inside one component, matching px
+    pre_filter_cap: int = option(63, 15, 127)  # SGBM raises lower values to 15; above 127 its 8-bit table overflows
+    mode: str = option("sgbm3way", choices=tuple(MODES))  # sgbm, hh, sgbm3way, hh4
     pad_left: bool = True  # match the left band too (SGBM leaves num_disparities columns empty)
     wls: bool = False  # opencv-contrib WLS filter with a right-view matcher (fills holes)
-    wls_lambda: float = 8000.0
-    wls_sigma: float = 1.5
-    max_depth: float = 80.0  # m: points further away are left out of the cloud
-    cloud_stride: int = 4  # px between point-cloud samples
-    cloud_max_points: int = 20000
-    box_samples: int = 256  # pixels sampled inside each object box for its robust depth
-    box_keep: float = 0.5  # middle share of the sorted samples averaged
-    disparity_sigma: float = 0.5  # px at matching resolution, the noise behind the depth uncertainty
-    min_yaw_points: int = 40  # stereo points on an object needed to fit its yaw from shape
-    depth_gate: float = 3.0  # a box's stereo depth is taken within this many sigmas of its monocular range ...
-    depth_gate_floor: float = 0.25  # ... and at least this fraction of it
+    wls_lambda: float = option(8000.0, 0)
+    wls_sigma: float = option(1.5, gt=0)
+    max_depth: float = option(80.0, gt=0)  # m: points further away are left out of the cloud
+    cloud_stride: int = option(4, 1)  # px between point-cloud samples
+    cloud_max_points: int = option(20000, 0)  # (0: no limit)
+    box_samples: int = option(256, 1)  # pixels sampled inside each object box for its robust depth
+    box_keep: float = option(0.5, gt=0, hi=1)  # middle share of the sorted samples averaged
+    disparity_sigma: float = option(0.5, gt=0)  # px at matching resolution, the noise behind the depth uncertainty
+    min_yaw_points: int = option(40, 3)  # stereo points on an object needed to fit its yaw from shape
+    depth_gate: float = option(3.0, 0)  # a box's stereo depth is taken within this many sigmas of its monocular range ...
+    depth_gate_floor: float = option(0.25, 0)  # ... and at least this fraction of it
 
 
 def has_ximgproc() -> bool:

@@ -19,7 +19,7 @@ from scipy.optimize import linear_sum_assignment
 
 from twin.lifting import measurement_cov
 from twin.objects import box_array, box_iou, rows
-from twin.stage import Context, Stage, StageConfig
+from twin.stage import Context, Stage, StageConfig, option
 from twin.vocab import VEHICLES
 
 from .draw import bev_view, draw_boxes
@@ -27,15 +27,15 @@ from .draw import bev_view, draw_boxes
 
 @dataclass
 class TrackConfig(StageConfig):
-    high_score: float = 0.5  # first association round
-    min_hits: int = 2  # matches before a track reports velocity and motion
-    max_age: int = 4  # missed frames before a track is dropped
-    accel_sigma: float = 2.0  # m/s², process noise of the constant-velocity model
-    range_sigma: float = 0.05  # relative range noise of ground lifting (grows with range)
-    gate_sigma: float = 4.0  # Mahalanobis-like gate on ground distance
-    min_iou: float = 0.05  # 2D overlap below which a pair needs a close ground match
-    moving_speed: float = 1.0  # m/s: above this a track is moving (with hysteresis below)
-    moving_sigmas: float = 2.0  # ... and above this many standard deviations of its speed
+    high_score: float = option(0.5, 0, 1)  # first association round
+    min_hits: int = option(2, 1)  # matches before a track reports velocity and motion
+    max_age: int = option(4, 0)  # missed frames before a track is dropped
+    accel_sigma: float = option(2.0, 0)  # m/s², process noise of the constant-velocity model
+    range_sigma: float = option(0.05, 0)  # relative range noise of ground lifting (grows with range)
+    gate_sigma: float = option(4.0, gt=0)  # Mahalanobis-like gate on ground distance
+    min_iou: float = option(0.05, 0, 1)  # 2D overlap below which a pair needs a close ground match
+    moving_speed: float = option(1.0, 0)  # m/s: above this a track is moving (with hysteresis below)
+    moving_sigmas: float = option(2.0, 0)  # ... and above this many standard deviations of its speed
 
 
 @dataclass

@@ -63,7 +63,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from twin.objects import box_array, box_iou, rows
-from twin.stage import Context, Stage, StageConfig
+from twin.stage import Context, Stage, StageConfig, option
 
 
 COLOURS = ("red", "yellow", "green")
@@ -75,29 +75,30 @@ HUE_GREEN = (38, 97)
 
 @dataclass
 class TrafficLightsConfig(StageConfig):
-    chroma_noise: float = 3.0  # levels of chroma above the housing's median that are still noise ...
-    noise_sigmas: float = 0.5  # ... or this many robust standard deviations of the housing's chroma
-    horizontal_ratio: float = 1.3  # width/height above which a housing is horizontal
-    trim_max: float = 0.15  # at most this share of the length trimmed as background per end
-    hue_weight: float = 1.0  # weight of the hue log-likelihood next to the lamp position's
-    green_margin: float = 0.5  # nats green must win by (a red read as green costs the most)
-    hue_floor: float = 2e-4  # colour mass added to each hue family: little colour, little hue evidence
-    red_amber_mix: float = 0.3  # share of red lamps showing amber hue (and amber lamps red)
-    green_mix: float = 0.05  # share of red or amber lamps showing green hue (and the reverse)
-    front_contrast: float = 0.012  # lamp-map contrast of the brightest segment over the median one: lit
-    front_colour: float = 0.0004  # ... or this much more lamp-coloured mass in one segment than the median
-    arrow_min_px: int = 16  # lit lamps smaller than this (px) get arrow "unknown"
-    arrow_solidity: float = 0.82  # lit shapes filling more of their convex hull are round lamps
-    arrow_coverage: float = 0.4  # ... and so are those lighting more of the lamp's disc
-    stay: float = 0.7  # HMM: probability that a light keeps its colour from one frame to the next
-    forward: float = 0.8  # ... and of a change, the share going the cycle's way (red>green>yellow>red)
-    temperature: float = 1.0  # softness of the per-frame colour likelihoods
-    match_iou: float = 0.1  # association of boxes with the previous frame's lights
-    max_age: int = 5  # frames a light is kept without a detection
-    flash_window: float = 3.0  # s of lit/unlit history for flashing
-    min_width: float = 2.0  # px, narrower boxes are left unknown
-    min_height: float = 6.0  # px, shorter ones too
-    border: float = 1.0  # px: boxes this close to the image border are cut, their lamps may be missing
+    chroma_noise: float = option(3.0, 0, 255)  # levels of chroma above the housing's median that are still noise ...
+    noise_sigmas: float = option(0.5, 0)  # ... or this many robust standard deviations of the housing's chroma
+    horizontal_ratio: float = option(1.3, gt=0)  # width/height above which a housing is horizontal
+    trim_max: float = option(0.15, 0, 0.5)  # at most this share of the length trimmed as background per end
+    hue_weight: float = option(1.0, 0)  # weight of the hue log-likelihood next to the lamp position's
+    green_margin: float = option(0.5, 0)  # nats green must win by (a red read as green costs the most)
+    hue_floor: float = option(2e-4, gt=0)  # colour mass added to each hue family: little colour, little hue evidence
+    # the two mixes are log-probabilities of the hue confusion matrix: neither may be 0 or fill a row
+    red_amber_mix: float = option(0.3, gt=0, lt=1)  # share of red lamps showing amber hue (and amber lamps red)
+    green_mix: float = option(0.05, gt=0, lt=0.5)  # share of red or amber lamps showing green hue (and the reverse)
+    front_contrast: float = option(0.012, 0)  # lamp-map contrast of the brightest segment over the median one: lit
+    front_colour: float = option(0.0004, 0)  # ... or this much more lamp-coloured mass in one segment than the median
+    arrow_min_px: int = option(16, 1)  # lit lamps smaller than this (px) get arrow "unknown"
+    arrow_solidity: float = option(0.82, 0, 1)  # lit shapes filling more of their convex hull are round lamps
+    arrow_coverage: float = option(0.4, 0, 1)  # ... and so are those lighting more of the lamp's disc
+    stay: float = option(0.7, 0, 1)  # HMM: probability that a light keeps its colour from one frame to the next
+    forward: float = option(0.8, 0, 1)  # ... and of a change, the share going the cycle's way (red>green>yellow>red)
+    temperature: float = option(1.0, gt=0)  # softness of the per-frame colour likelihoods
+    match_iou: float = option(0.1, 0, 1)  # association of boxes with the previous frame's lights
+    max_age: int = option(5, 0)  # frames a light is kept without a detection
+    flash_window: float = option(3.0, gt=0)  # s of lit/unlit history for flashing
+    min_width: float = option(2.0, 0)  # px, narrower boxes are left unknown
+    min_height: float = option(6.0, 0)  # px, shorter ones too
+    border: float = option(1.0, 0)  # px: boxes this close to the image border are cut, their lamps may be missing
 
 
 @dataclass

@@ -190,7 +190,7 @@ def test_golden_debug_images():
     img = render(cam, lines, seed=3)
     stage = Lanes(LaneConfig(track=False))
     det = stage.detect(img, cam)
-    lanes = [stage._lane_doc(lg._track_from(f, i, f.coeffs, 1, 0)) for i, f in enumerate(det.fits)]
+    lanes = [stage.lane_doc(lg.track_from(f, i, f.coeffs, 1, 0)) for i, f in enumerate(det.fits)]
     from twin.stages.lanes import draw_overlay
 
     assert_golden("lanes/mask", det.mask, tol=2.0)

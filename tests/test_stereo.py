@@ -400,12 +400,12 @@ def test_eval_on_a_synthetic_middlebury_layout(tmp_path, scene):
 
 
 def test_eval_rejects_other_folders(tmp_path):
-    from twin.eval.stereo import _config
+    from twin.eval.stereo import stereo_config
 
     with pytest.raises(InputError, match="neither"):
         _eval(tmp_path)
     with pytest.raises(InputError, match="unknown option"):
-        _config(["nonsense=1"])
+        stereo_config(["nonsense=1"])
 
 
 # -- golden images -----------------------------------------------------------------------

@@ -14,6 +14,7 @@ KITTI rectified cameras are close to level; their camera height is 1.65 m (KITTI
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,6 +35,12 @@ class Calibration:
     baseline: float | None = None
     doffs: float = 0.0
 
+    def __post_init__(self) -> None:
+        if self.baseline is not None and not (math.isfinite(self.baseline) and self.baseline > 0):
+            raise ValueError(f"stereo baseline must be a positive number of metres, got {self.baseline}")
+        if not math.isfinite(self.doffs):
+            raise ValueError(f"stereo doffs must be finite, got {self.doffs}")
+
     @property
     def stereo(self) -> StereoRig | None:
         return StereoRig(self.camera, self.baseline, self.doffs) if self.baseline else None
@@ -48,10 +55,14 @@ class Calibration:
         return d
 
 
-def _read_kv(path: Path) -> dict[str, np.ndarray]:
+def read_kv(path: Path) -> dict[str, np.ndarray]:
     """``key: v v v`` or ``key v v v`` lines (all KITTI calibration files) to float arrays."""
     out: dict[str, np.ndarray] = {}
-    for line in path.read_text().splitlines():
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError:
+        raise InputError(f"{path}: not a text calibration file") from None
+    for line in text.splitlines():
         parts = line.replace(":", " ", 1).split()
         if len(parts) < 2:
             continue
@@ -63,6 +74,8 @@ def _read_kv(path: Path) -> dict[str, np.ndarray]:
 
 
 def _from_projection(P: np.ndarray, width: int, height: int, right: np.ndarray | None) -> Calibration:
+    if not np.isfinite(P).all() or (right is not None and not np.isfinite(right).all()):
+        raise ValueError("a projection matrix holds a number that is not finite")
     P = P.reshape(3, 4)
     intr = Intrinsics(float(P[0, 0]), float(P[1, 1]), float(P[0, 2]), float(P[1, 2]), width, height)
     cam = Camera.mounted(intr, KITTI_CAMERA_HEIGHT)
@@ -79,11 +92,17 @@ def load_kitti(path: str | Path, width: int, height: int, camera: int = 2) -> Ca
     (``calib.txt``) and raw (``calib_cam_to_cam.txt``) layouts.
     """
     path = Path(path)
-    kv = _read_kv(path)
+    kv = read_kv(path)
     right = camera + 1
     for key, rkey in ((f"P{camera}", f"P{right}"), (f"P_rect_0{camera}", f"P_rect_0{right}")):
-        if key in kv and kv[key].size == 12:
-            return _from_projection(kv[key], width, height, kv.get(rkey))
+        if key in kv:
+            for k in (key, rkey):
+                if k in kv and kv[k].size != 12:
+                    raise InputError(f"{path}: {k} has {kv[k].size} numbers, a projection matrix has 12")
+            try:
+                return _from_projection(kv[key], width, height, kv.get(rkey))
+            except ValueError as e:
+                raise InputError(f"{path}: {key}: {e}") from None
     raise InputError(f"{path}: no P{camera} / P_rect_0{camera} projection matrix found")
 
 
@@ -102,6 +121,8 @@ def load(path: str | Path, width: int | None = None, height: int | None = None) 
         return from_dict(data, width, height)
     except (yaml.YAMLError, json.JSONDecodeError, UnicodeDecodeError) as e:
         raise InputError(f"{path}: malformed calibration ({type(e).__name__})") from None
+    except RecursionError:
+        raise InputError(f"{path}: malformed calibration (nested too deeply)") from None
     except (KeyError, TypeError, ValueError) as e:
         raise InputError(f"{path}: malformed calibration: {e}") from None
 

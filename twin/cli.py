@@ -19,16 +19,20 @@ def _stage_registry():
 
 
 def _stages_epilog() -> str:
+    from .stage import option_range
+
     stages = _stage_registry()
     if not stages:
         return "stages: none installed yet (frames then carry camera and ego motion only)"
-    lines = ["stages and their options (set with --set STAGE.OPTION=VALUE):"]
+    lines = ["stages and their options (set with --set STAGE.OPTION=VALUE), default and valid values:"]
     for name, cls in stages.items():
         needed = sorted(needed_stages(cls, stages))
         req = f" (needs {', '.join(needed)})" if needed else ""
-        lines.append(f"  {name}{req}: {(cls.__doc__ or '').strip().splitlines()[0] if cls.__doc__ else ''}")
+        summary = " ".join((cls.__doc__ or "").strip().split("\n\n")[0].split())  # first paragraph, one line
+        lines.append(f"  {name}{req}: {summary}")
         for f in dataclasses.fields(cls.Config):
-            lines.append(f"      {f.name} = {f.default!r}")
+            rng = option_range(f)
+            lines.append(f"      {f.name} = {f.default!r}" + (f"  {rng}" if rng is not None and str(rng) else ""))
     return "\n".join(lines)
 
 
@@ -44,6 +48,8 @@ def build_stages(names: str | None, sets: list[str]):
 
     registry = _stage_registry()
     wanted = list(registry) if names in (None, "all") else [n.strip() for n in names.split(",") if n.strip()]
+    if not wanted:
+        raise InputError(f"--stages names no stage (available: {', '.join(registry)})")
     for n in wanted:
         if n not in registry:
             raise InputError(f"unknown stage '{n}' (available: {', '.join(registry) or 'none'})")
@@ -76,6 +82,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     from .runner import Runner
     from .sources import open_source
 
+    if args.limit is not None and args.limit < 1:
+        raise InputError(f"--limit must be at least 1, got {args.limit}")
     source = open_source(args.source, args.calib, args.kind)
     stages = build_stages(args.stages, args.set)
     summary = Runner(source, args.out, stages, debug=args.debug, force=args.force).run(
@@ -152,12 +160,15 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def cmd_view(args: argparse.Namespace) -> int:
+    if args.port is not None and not 1 <= args.port <= 65535:
+        raise InputError(f"--port must be a port between 1 and 65535, got {args.port}")
     if args.viser:
         if args.save or args.serve:
             raise InputError("--save and --serve go with --rerun; --viser serves the run itself")
         from .viewer.viser_view import serve
 
-        serve(args.run_dir, host=args.host, port=args.port or 8080, frames_dir=args.frames_dir, play=args.play)
+        serve(args.run_dir, host=args.host, port=args.port if args.port is not None else 8080,
+              frames_dir=args.frames_dir, play=args.play)
         return 0
     if args.save and args.serve:
         raise InputError("choose one of --save FILE.rrd and --serve")
@@ -245,10 +256,11 @@ def parser() -> argparse.ArgumentParser:
     w.add_argument("--serve", action="store_true", help="serve the recording in the Rerun web viewer")
     w.add_argument("--host", default="127.0.0.1", help="address to bind the servers to (default: %(default)s)")
     w.add_argument("--port", type=int, help="port of the Viser server (default 8080) or of the Rerun web viewer "
-                                            "(default 9090)")
+                                            "(default 9090); a busy one is replaced by a free one")
     w.add_argument("--frames-dir", help="frame folder inside RUN_DIR (default: frames/, else truth/)")
     w.add_argument("--image-format", choices=("jpeg", "keep", "none"), default="jpeg",
-                   help="camera images in the recording: JPEG, as on disk, or none (default: %(default)s)")
+                   help="camera images in the recording: JPEG, lossless PNG of the decoded pixels (keep), "
+                        "or none (default: %(default)s)")
     w.add_argument("--play", action="store_true", help="Viser: start playing at once")
     w.set_defaults(func=cmd_view)
 
@@ -279,6 +291,10 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except BrokenPipeError:
         return 141
+    except OSError as e:  # the file system said no: read-only, full, not a folder, ...
+        where = f": {e.filename}" if e.filename else ""
+        print(f"twin: error: {e.strerror or e}{where}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -38,8 +38,13 @@ def sample_flow(flow: np.ndarray, uv: np.ndarray, scale: float) -> np.ndarray:
         return np.zeros((0, 2), np.float32)
     x = (uv[:, 0] + 0.5) * scale - 0.5
     y = (uv[:, 1] + 0.5) * scale - 0.5
-    out = cv2.remap(flow, x.reshape(-1, 1), y.reshape(-1, 1), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return out.reshape(-1, 2)
+    # the points as a 2D map: cv2.remap takes maps of fewer than 32767 rows and columns
+    n = len(uv)
+    cols = min(n, 4096)
+    pad = -n % cols
+    mx, my = (np.pad(c, (0, pad), mode="edge").reshape(-1, cols) for c in (x, y))
+    out = cv2.remap(flow, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return out.reshape(-1, 2)[:n]
 
 
 def grid_points(width: int, height: int, stride: int, boxes: np.ndarray | None = None,

@@ -18,6 +18,7 @@ single point too and always return 2D arrays.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import cv2
@@ -80,6 +81,10 @@ class Intrinsics:
     dist: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
+        values = (self.fx, self.fy, self.cx, self.cy, *self.dist)
+        if not all(math.isfinite(v) for v in values):
+            raise ValueError(f"intrinsics must be finite numbers, got fx={self.fx}, fy={self.fy}, cx={self.cx}, "
+                             f"cy={self.cy}, dist={list(self.dist)}")
         if self.fx <= 0 or self.fy <= 0:
             raise ValueError(f"focal lengths must be positive, got fx={self.fx}, fy={self.fy}")
         if self.width <= 0 or self.height <= 0:
@@ -115,6 +120,8 @@ class Camera:
         T = np.asarray(self.T_ego_cam, dtype=np.float64)
         if T.shape != (4, 4):
             raise ValueError(f"T_ego_cam must be 4x4, got {T.shape}")
+        if not np.isfinite(T).all():
+            raise ValueError("T_ego_cam holds a non-finite number")
         R = T[:3, :3]
         if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
             raise ValueError("T_ego_cam rotation is not a proper rotation matrix")

@@ -1,15 +1,26 @@
-"""Atomic file writes and the canonical JSON encoding of run files."""
+"""Atomic file writes, the canonical JSON encoding of run files, and C libraries' stderr."""
 
 from __future__ import annotations
 
 import json
 import os
+import sys
 import tempfile
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import cv2
 import numpy as np
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+FILE_MODE = 0o666 & ~_umask()  # what open() would give: mkstemp's files are 0600
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:
@@ -20,11 +31,31 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:
+            os.fchmod(f.fileno(), FILE_MODE)
             f.write(data)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+@contextmanager
+def native_stderr() -> Iterator[list[str]]:
+    """Collect what C libraries (libjpeg, libpng, ffmpeg) print on file descriptor 2 while
+    the block runs, instead of letting it reach the terminal; the text is in the yielded
+    list afterwards."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    said: list[str] = []
+    with tempfile.TemporaryFile() as tmp:
+        os.dup2(tmp.fileno(), 2)
+        try:
+            yield said
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            tmp.seek(0)
+            said.append(tmp.read().decode(errors="replace"))
 
 
 def atomic_write_text(path: str | Path, text: str) -> None:

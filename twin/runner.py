@@ -6,6 +6,7 @@ Run folder::
     RUN_DIR/frames/NNNNNN.json          merged scene (twin.schema.Frame), one per frame
     RUN_DIR/stages/STAGE/NNNNNN.json    each stage's fragment of that frame
     RUN_DIR/state/NNNNNN.json           state of stateful stages after the frame (resume; data, no code)
+    RUN_DIR/inputs/NNNNNN.json          name, size and mtime of the files the frame was made from
     RUN_DIR/debug/STAGE/NAME/NNNNNN.png debug images (with debug on)
     RUN_DIR/files/STAGE/NAME/NNNNNN.*   side files for the viewers (e.g. stereo point clouds)
     RUN_DIR/images/NNNNNN.jpg           frames of video sources (image sources are referenced)
@@ -18,9 +19,13 @@ byte-identical frame files.
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import json
+import os
 import shutil
+import socket
+import sys
 import time
 import traceback
 from dataclasses import dataclass, field
@@ -43,6 +48,33 @@ from .stage import Context, FrameInput, MissingProduct, Stage
 
 class StageError(Exception):
     """A stage raised on a frame; the message names both."""
+
+
+class RunLock:
+    """An exclusive lock on a run folder for one ``twin run`` at a time: two runs writing
+    one folder would mix their frames. The lock is the kernel's (flock), so it goes away
+    with its process, however that ends; the file says who holds it."""
+
+    NAME = ".lock"
+
+    def __init__(self, folder: Path) -> None:
+        path = folder / self.NAME
+        self._file = open(path, "a+")
+        try:
+            fcntl.flock(self._file, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            self._file.seek(0)
+            holder = self._file.read().strip() or "another process"
+            self._file.close()
+            raise InputError(f"{folder} is in use by another twin run ({holder}); wait for it to end "
+                             "or choose another --out") from None
+        self._file.seek(0)
+        self._file.truncate()
+        self._file.write(f"pid {os.getpid()} on {socket.gethostname()}\n")
+        self._file.flush()
+
+    def release(self) -> None:
+        self._file.close()
 
 
 def frame_name(i: int) -> str:
@@ -99,6 +131,7 @@ class Runner:
         self.timings = Timings()
         self._state_at: dict[str, int] = {}
         self._last: FrameInput | None = None
+        self._lock: RunLock | None = None
         self._stage_ms = 0.0
 
     # -- configuration -------------------------------------------------------------------
@@ -113,6 +146,12 @@ class Runner:
         run_json = self.out / "run.json"
         if self.out.exists() and not self.out.is_dir():
             raise InputError(f"output path exists and is not a folder: {self.out}")
+        out, src = self.out.resolve(), Path(self.source.path).resolve()
+        if out == src or out in src.parents:
+            raise InputError(f"--out {self.out} holds the source {src}: a run there would write among its files "
+                             "(and --force delete them); choose another folder")
+        self.out.mkdir(parents=True, exist_ok=True)
+        self._lock = RunLock(self.out)
         if run_json.is_file():
             try:
                 old = json.loads(run_json.read_text()).get("config_hash")
@@ -122,11 +161,10 @@ class Runner:
                 if not self.force:
                     raise InputError(f"{self.out} holds a run with another source or configuration; "
                                      "pass --force to replace it or choose another --out")
-                for sub in ("frames", "stages", "state", "debug", "files", "images"):
+                for sub in ("frames", "stages", "state", "inputs", "debug", "files", "images"):
                     shutil.rmtree(self.out / sub, ignore_errors=True)
-        elif self.out.is_dir() and any(self.out.iterdir()) and not self.force:
+        elif any(p.name != RunLock.NAME for p in self.out.iterdir()) and not self.force:
             raise InputError(f"{self.out} is not empty and holds no twin run; choose another --out or pass --force")
-        self.out.mkdir(parents=True, exist_ok=True)
         self._write_run_json(digest, status="running")
         return digest
 
@@ -140,6 +178,49 @@ class Runner:
         if self._last is not None and self._last.index == i:
             return self._last
         return self.source.frame(i)
+
+    # -- inputs ----------------------------------------------------------------------------
+    def _inputs_path(self, i: int) -> Path:
+        return self.out / "inputs" / f"{frame_name(i)}.json"
+
+    def _inputs(self, i: int) -> list:
+        """What frame ``i`` was made from: name, size and modification time of its image
+        files (a video's frames: the video file's)."""
+        files = [self.source.left[i]] + ([self.source.right[i]] if self.source.right else [])
+        out = []
+        for p in files:
+            try:
+                st = p.stat()
+            except OSError:
+                continue
+            if p.is_file():
+                out.append([p.name, st.st_size, st.st_mtime_ns])
+        return out
+
+    def _forget_changed(self, n: int) -> None:
+        """Where the inputs of a frame made earlier have changed since (an image edited in
+        place), that frame and every later one are made again: stateful stages carried
+        it forward. Only files this run wrote are removed."""
+        for i in range(n):
+            p = self._inputs_path(i)
+            made = p.is_file() or (self.out / "frames" / f"{frame_name(i)}.json").is_file()
+            if not made:
+                continue
+            try:
+                same = p.is_file() and json.loads(p.read_bytes()) == self._inputs(i)
+            except ValueError:
+                same = False
+            if same:
+                continue
+            print(f"twin: the input of frame {i} differs from the one this run was made from; "
+                  f"making frames {i}-{len(self.source) - 1} again", file=sys.stderr)
+            for folder in [self.out / d for d in ("frames", "state", "inputs", "images")] + \
+                    [d for top in ("stages", "debug", "files") for d in (self.out / top).glob("**/")]:
+                for f in folder.glob("*.*") if folder.is_dir() else ():
+                    if f.is_file() and f.stem.isdigit() and int(f.stem) >= i:
+                        f.unlink()
+            self._state_at.clear()
+            return
 
     def _fragment_path(self, stage: Stage, i: int) -> Path:
         return self.out / "stages" / stage.name / f"{frame_name(i)}.json"
@@ -225,7 +306,8 @@ class Runner:
             raise StageError(str(e)) from None
         except Exception as e:  # noqa: BLE001 - reported with frame and stage, run kept
             atomic_write_text(self.out / "error.log", traceback.format_exc())
-            raise StageError(f"stage '{stage.name}' failed on frame {f.index}: {type(e).__name__}: {e} "
+            said = " ".join(str(e).split())  # one line, whatever the library's message looked like
+            raise StageError(f"stage '{stage.name}' failed on frame {f.index}: {type(e).__name__}: {said} "
                              f"(traceback in {self.out / 'error.log'})") from None
         ms = (time.perf_counter() - t0) * 1e3
         self.timings.add(stage.name, ms)
@@ -258,15 +340,21 @@ class Runner:
         run even if their fragment exists (replaying state); with ``write`` False only
         their state moves."""
         frame_path = self.out / "frames" / f"{frame_name(i)}.json"
-        if write and frame_path.is_file():
-            return False
-        f = self._frame(i)
         stored: dict[str, dict] = {}
         for stage in self.stages:
             fp = self._fragment_path(stage, i)
             if fp.is_file():
                 stored[stage.name] = json.loads(fp.read_bytes())
-        run = {s.name for s in self.stages if s.name not in stored or (advance is not None and s.name in advance)}
+        # a stage whose fragment or side files (a point cloud) are gone runs again
+        lost = {name for name, frag in stored.items()
+                if not all((self.out / p).is_file() for p in frag.get("files", {}).values())}
+        run = {s.name for s in self.stages
+               if s.name not in stored or s.name in lost or (advance is not None and s.name in advance)}
+        f = self._frame(i)
+        kept_image = f.image_path is not None or f.load_image is None or \
+            (self.out / "images" / f"{frame_name(i)}.jpg").is_file()
+        if write and frame_path.is_file() and not run and kept_image:
+            return False
         if advance is not None and run - advance:
             missing = sorted(run - advance)
             raise StageError(f"cannot resume: fragment of stage '{missing[0]}' for frame {i} is missing")
@@ -305,6 +393,7 @@ class Runner:
             atomic_write_text(self._checkpoint(i), json.dumps(ck, separators=(",", ":")))
         if not write:
             return True
+        atomic_write_text(self._inputs_path(i), json.dumps(self._inputs(i)))
         if f.image_path is None and f.load_image is not None and not (self.out / image).is_file():
             write_image(self.out / image, f.image)
         scene["stages"] = [s.name for s in self.stages]
@@ -320,8 +409,17 @@ class Runner:
         return True
 
     def run(self, progress: bool = True, limit: int | None = None) -> RunSummary:
+        try:
+            return self._run(progress, limit)
+        finally:
+            if self._lock is not None:
+                self._lock.release()
+                self._lock = None
+
+    def _run(self, progress: bool, limit: int | None) -> RunSummary:
         digest = self._prepare()
         n = len(self.source) if limit is None else min(limit, len(self.source))
+        self._forget_changed(len(self.source))
         computed = reused = 0
         t0 = time.perf_counter()
         # disable=None: tqdm stays silent when stderr is not a terminal (logs, CI)

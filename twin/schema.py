@@ -15,12 +15,23 @@ import json
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
 SCHEMA_VERSION = "1.0"
 SCHEMA_FILE = Path(__file__).with_name("scene.schema.json")
 
 Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
+Size3 = Annotated[list[Annotated[float, Field(gt=0)]], Field(min_length=3, max_length=3)]
+
+
+def _no_parent(path: str) -> str:
+    if not path or ".." in path.replace("\\", "/").split("/"):
+        raise ValueError("a path in a run may not be empty or lead up and out with '..'")
+    return path
+
+
+#: a path in a run: relative to the run folder (or absolute for an image source's own files), never up and out
+RunPath = Annotated[str, AfterValidator(_no_parent)]
 ObjectClass = Literal["car", "truck", "bus", "motorcycle", "bicycle", "person",
                       "traffic_light", "stop_sign", "cone", "other", "unknown"]
 MotionState = Literal["parked", "moving", "stopped", "unknown"]
@@ -35,16 +46,16 @@ SignKind = Literal["stop", "speed_limit", "speed_bump", "other", "unknown"]
 
 
 class Model(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)  # unknown is null, never NaN
 
 
 class IntrinsicsInfo(Model):
-    fx: float = Field(description="focal length along u, px")
-    fy: float = Field(description="focal length along v, px")
+    fx: float = Field(gt=0, description="focal length along u, px")
+    fy: float = Field(gt=0, description="focal length along v, px")
     cx: float = Field(description="principal point u, px")
     cy: float = Field(description="principal point v, px")
-    width: int = Field(description="image width, px")
-    height: int = Field(description="image height, px")
+    width: int = Field(gt=0, description="image width, px")
+    height: int = Field(gt=0, description="image height, px")
     dist: list[float] = Field(default_factory=list, description="OpenCV distortion k1 k2 p1 p2 [k3 ...]")
 
 
@@ -83,7 +94,7 @@ class Object(Model):
     box: Box2D | None = Field(None, description="2D box in the camera image")
     truncated: bool = Field(False, description="box touches the image border")
     center: Vec3 | None = Field(None, description="centre of the 3D box in the ego frame, m")
-    size: Vec3 | None = Field(None, description="length (x), width (y), height (z) of the 3D box, m")
+    size: Size3 | None = Field(None, description="length (x), width (y), height (z) of the 3D box, m")
     yaw: float | None = Field(None, description="heading about ego z, rad; 0 = facing +x (same as ego)")
     velocity: Vec3 | None = Field(None, description="world velocity expressed in the ego frame, m/s")
     speed: float | None = Field(None, ge=0, description="world speed, m/s")
@@ -139,7 +150,7 @@ class Frame(Model):
     schema_version: str = SCHEMA_VERSION
     index: int = Field(ge=0, description="frame index in the source")
     timestamp: float = Field(description="time since the first frame, s")
-    image: str | None = Field(None, description="path of the camera image, relative to the run folder or absolute")
+    image: RunPath | None = Field(None, description="path of the camera image, relative to the run folder or absolute")
     camera: CameraInfo
     ego: EgoState = Field(default_factory=EgoState)
     lanes: list[Lane] = Field(default_factory=list)
@@ -147,8 +158,8 @@ class Frame(Model):
     traffic_lights: list[TrafficLight] = Field(default_factory=list)
     signs: list[Sign] = Field(default_factory=list)
     events: list[Event] = Field(default_factory=list)
-    debug: dict[str, str] = Field(default_factory=dict, description="debug image name -> path relative to the run folder")
-    files: dict[str, str] = Field(default_factory=dict, description="side file name -> path relative to the run "
+    debug: dict[str, RunPath] = Field(default_factory=dict, description="debug image name -> path relative to the run folder")
+    files: dict[str, RunPath] = Field(default_factory=dict, description="side file name -> path relative to the run "
                                   "folder; 'stereo/points': binary PLY point cloud (x y z float32 in the ego "
                                   "frame, m; red green blue uint8)")
     stages: list[str] = Field(default_factory=list, description="stages that produced this frame")

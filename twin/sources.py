@@ -19,19 +19,34 @@ import numpy as np
 from . import calib as calib_io
 from .calib import Calibration
 from .errors import InputError
+from .io import native_stderr
 from .kitti import FRAME_INTERVAL, read_oxts
 from .stage import FrameInput
 
 IMAGE_EXTS = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".webp"}
 VIDEO_EXTS = {".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg"}
+MIN_SIDE = 32  # px: below this no detector, flow or lane mask has anything to work on
 KINDS = ("video", "images", "stereo", "synthetic", "kitti-raw", "kitti-tracking",
          "kitti-odometry", "kitti-object")
 
 
+#: what libjpeg / libpng say about an image they could only partly decode
+DECODE_FAILURES = ("premature end", "corrupt jpeg", "error")
+
+
 def read_image(path: Path) -> np.ndarray:
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise InputError(f"cannot decode image: {path}")
+    """BGR ``(H, W, 3)`` uint8 of an image file; a file that does not decode whole (a
+    truncated JPEG decodes partly, with a warning) is an InputError whose one line holds
+    what the decoder said."""
+    try:
+        data = np.fromfile(path, np.uint8)
+    except OSError as e:
+        raise InputError(f"cannot read image {path}: {e.strerror or e}") from None
+    with native_stderr() as said:
+        img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
+    noise = " ".join(said[0].split())
+    if img is None or any(w in noise.lower() for w in DECODE_FAILURES):
+        raise InputError(f"cannot decode image: {path}" + (f" ({noise[:160]})" if noise else ""))
     return img
 
 
@@ -79,9 +94,19 @@ class Source:
             calib=self.per_frame_calib[i] if self.per_frame_calib else self.calib,
             image_path=str(self.left[i]),
             ego=self.ego[i] if self.ego else None,
-            load_image=lambda p=self.left[i]: read_image(p),
-            load_right=(lambda p=right: read_image(p)) if right else None,
+            load_image=lambda p=self.left[i]: self._sized(read_image(p), p, i),
+            load_right=(lambda p=right: self._sized(read_image(p), p, i)) if right else None,
         )
+
+    def _sized(self, image: np.ndarray, path: Path, i: int) -> np.ndarray:
+        """The image, checked against the calibration's size: a frame of another size in
+        the middle of a sequence would put every box in the wrong pixel scale."""
+        k = (self.per_frame_calib[i] if self.per_frame_calib else self.calib).camera.intrinsics
+        h, w = image.shape[:2]
+        if (w, h) != (k.width, k.height):
+            raise InputError(f"{path}: frame {i} is {w}x{h}, but the calibration (and the first frame) is "
+                             f"{k.width}x{k.height}")
+        return image
 
     def describe(self) -> dict:
         return {"path": str(self.path), "kind": self.kind, "frames": len(self),
@@ -91,6 +116,8 @@ class Source:
         """Fail early on the first frame: decodable, left/right sizes agree with calibration."""
         first = read_image(self.left[0])
         h, w = first.shape[:2]
+        if min(w, h) < MIN_SIDE:
+            raise InputError(f"{self.left[0]}: the images are {w}x{h}; twin needs at least {MIN_SIDE}x{MIN_SIDE} pixels")
         if self.right:
             if len(self.right) != len(self.left):
                 raise InputError(f"{self.path}: {len(self.left)} left but {len(self.right)} right images")
@@ -106,10 +133,12 @@ class VideoSource(Source):
     """A video file, read sequentially and seeked only when a run resumes."""
 
     def __init__(self, path: Path, calib_file: Path | None):
-        cap = cv2.VideoCapture(str(path))
-        ok, first = cap.read() if cap.isOpened() else (False, None)
+        with native_stderr() as said:  # ffmpeg speaks on stderr: folded into the error line
+            cap = cv2.VideoCapture(str(path))
+            ok, first = cap.read() if cap.isOpened() else (False, None)
         if not ok:
-            raise InputError(f"cannot read video: {path}")
+            noise = " ".join(said[0].split())
+            raise InputError(f"cannot read video: {path}" + (f" ({noise[:160]})" if noise else ""))
         if calib_file is None:
             raise InputError(f"no calibration found for {path}; pass --calib FILE (make one with 'twin calibrate')")
         n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
@@ -121,11 +150,14 @@ class VideoSource(Source):
     def _read(self, i: int) -> np.ndarray:
         if i == 0:
             return self._first
-        if i != self._pos:
-            self._cap.set(cv2.CAP_PROP_POS_FRAMES, i)
-        ok, img = self._cap.read()
+        with native_stderr() as said:
+            if i != self._pos:
+                self._cap.set(cv2.CAP_PROP_POS_FRAMES, i)
+            ok, img = self._cap.read()
         if not ok:
-            raise InputError(f"{self.path}: cannot read frame {i} of {len(self)} (truncated video?)")
+            noise = " ".join(said[0].split())
+            raise InputError(f"{self.path}: cannot read frame {i} of {len(self)} (truncated video?"
+                             + (f" {noise[:160]}" if noise else "") + ")")
         self._pos = i + 1
         return img
 
@@ -243,12 +275,18 @@ def open_odometry(path: Path, calib_file: Path | None) -> Source:
     right = list_images(path / "image_3") if (path / "image_3").is_dir() else None
     cal = _calib_or(path / "calib.txt", calib_file, left[0])
     times = _read_floats(path / "times.txt")[:, 0] if (path / "times.txt").is_file() else None
+    ids = _frame_ids(left)
+    if times is not None and len(times) <= max(ids):
+        raise InputError(f"{path / 'times.txt'}: {len(times)} times, but the images run to frame {max(ids)}")
     ego = None
     poses = path.parent.parent / "poses" / f"{path.name}.txt"
     if poses.is_file() and times is not None:
         p = _read_floats(poses)
+        if p.shape[1] != 12 or len(p) < len(left):
+            raise InputError(f"{poses}: {len(p)} poses of {p.shape[1]} numbers; expected 12 numbers (a 3x4 pose) "
+                             f"for each of the {len(left)} frames")
         ego = _ego_from_poses(p[: len(left)], times[: len(left)])
-    ts = [float(times[i]) for i in _frame_ids(left)] if times is not None else None
+    ts = [float(times[i]) for i in ids] if times is not None else None
     return Source(path, "kitti-odometry", left, cal, right, timestamps=ts, ego=ego)
 
 
@@ -346,11 +384,12 @@ def open_source(path: str | Path, calib_file: str | Path | None = None, kind: st
     kind = kind or detect_kind(path)
     if not path.exists():
         raise InputError(f"no such file or folder: {path}")
-    if kind == "video":
-        src: Source = VideoSource(path, cf)
-    elif kind in OPENERS:
-        src = OPENERS[kind](path, cf)
-    else:
+    if kind != "video" and kind not in OPENERS:
         raise InputError(f"unknown source kind '{kind}' (one of {', '.join(KINDS)})")
-    src.check()
+    try:
+        src: Source = VideoSource(path, cf) if kind == "video" else OPENERS[kind](path, cf)
+        src.check()
+    except (OSError, ValueError, KeyError, IndexError, TypeError, AttributeError) as e:
+        # a layout's file missing or malformed (e.g. --kind synthetic on an image folder)
+        raise InputError(f"{path} does not read as a '{kind}' source: {type(e).__name__}: {e}") from None
     return src

@@ -29,6 +29,7 @@ arrays and the dataclasses listed in ``state_types``, never pickles) so runs can
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Any, Callable, ClassVar
 
@@ -185,8 +186,77 @@ class Stage:
         return dataclasses.asdict(self.config)
 
 
+@dataclass(frozen=True)
+class Range:
+    """The valid values of a config option: bounds (``lo``/``hi`` inclusive, ``gt``/``lt``
+    exclusive, ``None`` unbounded), odd integers only, or a fixed vocabulary of strings."""
+
+    lo: float | None = None
+    hi: float | None = None
+    gt: float | None = None
+    lt: float | None = None
+    odd: bool = False
+    choices: tuple[str, ...] | None = None
+
+    def __contains__(self, value: Any) -> bool:
+        if self.choices is not None:
+            return value in self.choices
+        if isinstance(value, float) and not math.isfinite(value):
+            return False
+        return ((self.lo is None or value >= self.lo) and (self.hi is None or value <= self.hi)
+                and (self.gt is None or value > self.gt) and (self.lt is None or value < self.lt)
+                and (not self.odd or value % 2 == 1))
+
+    def bounds(self) -> str:
+        """``[0, 1]``, ``(0, 1]``, ``>= 16``, ``> 0`` ...; empty without bounds."""
+        low = (f"[{_num(self.lo)}", f">= {_num(self.lo)}") if self.lo is not None else \
+            (f"({_num(self.gt)}", f"> {_num(self.gt)}") if self.gt is not None else None
+        high = (f"{_num(self.hi)}]", f"<= {_num(self.hi)}") if self.hi is not None else \
+            (f"{_num(self.lt)})", f"< {_num(self.lt)}") if self.lt is not None else None
+        if low and high:
+            return f"{low[0]}, {high[0]}"
+        return low[1] if low else high[1] if high else ""
+
+    def __str__(self) -> str:
+        """As ``twin run --help`` shows it next to the default."""
+        if self.choices is not None:
+            return " | ".join(self.choices)
+        return ", ".join(x for x in ("odd" if self.odd else "", self.bounds()) if x)
+
+    def wanted(self, kind: type, value: Any = None) -> str:
+        """What an option of this range and type takes, for the error message on ``value``."""
+        if self.choices is not None:
+            return f"one of {', '.join(self.choices)}"
+        b = self.bounds()
+        if kind is float:
+            noun = "a number" if b and math.isfinite(value if value is not None else 0.0) else "a finite number"
+        else:
+            noun = "an odd integer" if self.odd else "an integer" if kind is int else "a value"
+        return f"{noun} in {b}" if "," in b else f"{noun} {b}".rstrip()
+
+
+def _num(x: float) -> str:
+    return f"{x:g}"
+
+
+def option(default: Any, lo: float | None = None, hi: float | None = None, *, gt: float | None = None,
+           lt: float | None = None, odd: bool = False, choices: tuple[str, ...] | None = None) -> Any:
+    """A config field with its valid values declared next to it: ``option(0.35, 0, 1)``
+    is [0, 1], ``option(1.5, gt=0)`` is > 0, ``option(0.25, 0, lt=1)`` is [0, 1),
+    ``option(5, 1, odd=True)`` odd and >= 1, ``option("a", choices=("a", "b"))`` a
+    vocabulary. :func:`make_config` rejects values outside it, ``twin run --help`` shows it."""
+    return field(default=default, metadata={"range": Range(lo, hi, gt, lt, odd, choices)})
+
+
+def option_range(f: dataclasses.Field) -> Range | None:
+    """The declared valid values of a config field (None where it declares none)."""
+    return f.metadata.get("range")
+
+
 def make_config(cls: type[StageConfig], overrides: dict[str, str]) -> StageConfig:
-    """A config with ``field=value`` strings parsed to each field's declared type."""
+    """A config with ``field=value`` strings parsed to each field's declared type and
+    checked against its declared range (:func:`option`); floats must be finite. Errors are
+    ValueErrors of one line naming the option, the value and what it takes."""
     fields = {f.name: f for f in dataclasses.fields(cls)}
     values: dict[str, Any] = {}
     for key, raw in overrides.items():
@@ -194,13 +264,19 @@ def make_config(cls: type[StageConfig], overrides: dict[str, str]) -> StageConfi
             raise ValueError(f"unknown option '{key}' (options: {', '.join(fields) or 'none'})")
         default = fields[key].default
         kind = type(default) if default is not dataclasses.MISSING else str
+        rng = option_range(fields[key]) or Range()
         if kind is bool:
             if raw.lower() not in ("1", "0", "true", "false", "yes", "no"):
                 raise ValueError(f"option '{key}' takes true/false, got '{raw}'")
             values[key] = raw.lower() in ("1", "true", "yes")
-        else:
-            try:
-                values[key] = kind(raw)
-            except ValueError:
-                raise ValueError(f"option '{key}' takes a {kind.__name__}, got '{raw}'") from None
+            continue
+        try:
+            value = kind(raw)
+        except ValueError:
+            noun = {int: "an integer", float: "a number"}.get(kind, f"a {kind.__name__}")
+            raise ValueError(f"option '{key}' takes {noun}, got '{raw}'") from None
+        if value not in rng:  # NaN and inf are in no range
+            shown = f"'{raw}'" if kind is str else raw.strip()
+            raise ValueError(f"option '{key}' takes {rng.wanted(kind, value)}, got {shown}")
+        values[key] = value
     return cls(**values)

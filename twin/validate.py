@@ -15,6 +15,8 @@ def validate_frame_file(path: Path) -> str | None:
     """None if ``path`` is a valid frame whose index matches its name, else the problem."""
     try:
         frame = Frame.model_validate_json(path.read_bytes())
+    except OSError as e:
+        return f"{path}: cannot be read ({e.strerror or e})"
     except ValidationError as e:
         first = e.errors()[0]
         where = ".".join(str(x) for x in first["loc"])

@@ -159,11 +159,11 @@ def sparse_depth_image(uv: np.ndarray, z: np.ndarray, shape: tuple[int, int]) ->
 def velodyne_projection(calib_dir: Path) -> tuple[np.ndarray, Path]:
     """``(3, 4)`` matrix taking homogeneous Velodyne points to camera-2 pixels·depth
     (``P2 · R_rect · Tr_velo_cam``), and the calibration file it came from."""
-    from twin.calib import _read_kv
+    from twin.calib import read_kv
 
     tf = calib_dir / "calib_tracking_format.txt"
     if tf.is_file():
-        kv = _read_kv(tf)
+        kv = read_kv(tf)
         try:
             P, R, Tr = kv["P2"].reshape(3, 4), kv["R_rect"].reshape(3, 3), kv["Tr_velo_cam"].reshape(3, 4)
         except (KeyError, ValueError):
@@ -174,7 +174,7 @@ def velodyne_projection(calib_dir: Path) -> tuple[np.ndarray, Path]:
         if not (c2c.is_file() and v2c.is_file()):
             raise InputError(f"{calib_dir}: no calib_tracking_format.txt nor "
                              "calib_cam_to_cam.txt + calib_velo_to_cam.txt")
-        a, b = _read_kv(c2c), _read_kv(v2c)
+        a, b = read_kv(c2c), read_kv(v2c)
         try:
             P, R = a["P_rect_02"].reshape(3, 4), a["R_rect_00"].reshape(3, 3)
             Tr = np.column_stack((b["R"].reshape(3, 3), b["T"].reshape(3)))
@@ -272,9 +272,9 @@ def evaluate_stereo_boxes(pairs, boxes_for: BoxSource, classes: set[str], stereo
     from twin.stages.box_depth import center_depth, median_box_depth, robust_box_depth, surface_depth
     from twin.stages.stereo import Matcher, depth_from_disparity
 
-    from .stereo import _config
+    from .stereo import stereo_config
 
-    cfg = _config(stereo_set)
+    cfg = stereo_config(stereo_set)
     records: list[dict] = []
     matcher = None
     for name, left, right, gt_disp in pairs:

@@ -68,7 +68,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", action="append", default=[], metavar="OPTION=VALUE", help="lane stage option")
 
 
-def _stage(sets: list[str], **fixed):
+def lane_stage(sets: list[str], **fixed):
     from twin.errors import InputError
     from twin.stage import make_config
     from twin.stages.lanes import LaneConfig, Lanes
@@ -276,9 +276,9 @@ def _save(folder: Path, name: str, stage, image, cam, det) -> None:
 
     from twin.io import write_image
     from twin.stages.lanes import draw_overlay
-    from twin.stages.lanes_geometry import _track_from
+    from twin.stages.lanes_geometry import track_from
 
-    lanes = [stage._lane_doc(_track_from(f, i, f.coeffs, 1, 0)) for i, f in enumerate(det.fits)]
+    lanes = [stage.lane_doc(track_from(f, i, f.coeffs, 1, 0)) for i, f in enumerate(det.fits)]
     k = cam.intrinsics
     write_image(folder / f"{name}_mask.png", cv2.resize(det.mask, (k.width, k.height), interpolation=cv2.INTER_NEAREST))
     write_image(folder / f"{name}_bev.png", stage.draw_bev(image, cam, det, lanes))
@@ -306,7 +306,7 @@ def run_tusimple(args: argparse.Namespace) -> dict:
     images = list_images(img_dir)
     if args.limit:
         images = images[: args.limit]
-    stage = _stage(args.set, track=False)
+    stage = lane_stage(args.set, track=False)
     save = Path(args.save) if args.save else None
     vp_u = None if args.per_frame_yaw else dataset_vp_u(images)
     per, ms = [], []
@@ -423,7 +423,7 @@ def run_straight(args: argparse.Namespace) -> dict:
     print(json.dumps({"vanishing_point": [round(float(vp[0]), 1), round(float(vp[1]), 1)],
                       "pitch": round(cam.pitch, 4), "yaw": round(yaw, 4), "height": args.height,
                       "fx": round(intr.fx, 1), "fy": round(intr.fy, 1)}))
-    stage = _stage(args.set, track=False)
+    stage = lane_stage(args.set, track=False)
     save = Path(args.save) if args.save else None
     changes = []
     widths = []

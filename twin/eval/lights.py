@@ -268,6 +268,10 @@ def run(args: argparse.Namespace) -> dict:
         if args.limit is not None and args.limit < 1:
             raise InputError("--limit must be at least 1")
         return evaluate_crops(Path(args.data_dir), args.set, args.limit)
+    if args.data_dir:  # lights reads a synthetic sequence, never a folder it would silently ignore
+        raise InputError(f"'twin eval lights' takes no DATA_DIR (got {args.data_dir}): it evaluates a synthetic "
+                         "sequence (--synth-seed S, or --synth-dir DIR); traffic-light crops: 'twin eval "
+                         "traffic-lights DIR'")
     if args.synth_dir:
         folder = Path(args.synth_dir)
         if not (folder / "truth").is_dir():

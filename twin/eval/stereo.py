@@ -170,7 +170,7 @@ def middlebury_scenes(root: Path) -> list[Path]:
     return scenes
 
 
-def _config(overrides: list[str], defaults: dict[str, str] | None = None):
+def stereo_config(overrides: list[str], defaults: dict[str, str] | None = None):
     from twin.stages.stereo import StereoConfig
     from twin.stage import make_config
 
@@ -202,7 +202,7 @@ def _mean(rows: list[dict], key: str) -> float:
 def evaluate_kitti(root: Path, overrides: list[str], limit: int | None = None) -> dict:
     from twin.stages.stereo import Matcher
 
-    cfg = _config(overrides)
+    cfg = stereo_config(overrides)
     pairs = kitti_pairs(root)[:limit]
     rows, ms = [], []
     matcher, matcher_width = None, None
@@ -234,7 +234,7 @@ def evaluate_middlebury(root: Path, overrides: list[str], limit: int | None = No
         defaults = {"scale": "1"}
         if cal["ndisp"] > 0:
             defaults["num_disparities"] = str(int(math.ceil(cal["ndisp"] / 16.0) * 16))
-        cfg = _config(overrides, defaults)
+        cfg = stereo_config(overrides, defaults)
         left, right = _read(scene / "im0.png"), _read(scene / "im1.png")
         gt = read_pfm(scene / "disp0GT.pfm")
         mask_path = scene / "mask0nocc.png"
