@@ -287,3 +287,14 @@ def test_broken_video_is_one_line_with_ffmpegs_words(tmp_path, capfd):
     line = _one_line_error(capfd, ["run", bad, "--calib", _calib(tmp_path / "c.yaml"), "--out", tmp_path / "o"],
                            "cannot read video")
     assert "moov atom" in line or line.endswith("bad.mp4")
+
+
+@pytest.mark.parametrize("text", ["{not json", "[1, 2]"])
+def test_malformed_provenance_names_its_file(text, tmp_path):
+    from twin.stages.detectors.nanodet import DEFAULT_MODEL, open_checked
+
+    model = tmp_path / "m.onnx"
+    model.write_bytes(Path(DEFAULT_MODEL).read_bytes()[:100])
+    (tmp_path / "m.json").write_text(text)
+    with pytest.raises(ValueError, match=r"m\.json"):
+        open_checked(model)

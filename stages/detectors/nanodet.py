@@ -320,7 +320,12 @@ def open_checked(model_path: str | Path, threads: int = 2):
         raise FileNotFoundError(f"model not found: {model_path}")
     if not prov_path.is_file():
         raise FileNotFoundError(f"model provenance file not found: {prov_path}")
-    provenance = json.loads(prov_path.read_text())
+    try:
+        provenance = json.loads(prov_path.read_text())
+    except (ValueError, UnicodeDecodeError) as e:
+        raise ValueError(f"model provenance file {prov_path} is not valid JSON ({e})") from None
+    if not isinstance(provenance, dict):
+        raise ValueError(f"model provenance file {prov_path} does not hold a JSON object")
     expected = provenance.get("onnx_sha256")
     actual = _sha256(model_path)
     if actual != expected:
