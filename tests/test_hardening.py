@@ -298,3 +298,22 @@ def test_malformed_provenance_names_its_file(text, tmp_path):
     (tmp_path / "m.json").write_text(text)
     with pytest.raises(ValueError, match=r"m\.json"):
         open_checked(model)
+
+
+def test_full_disk_is_one_line(tmp_path):
+    """A run on a 300 KB file system: one line, exit 1, and what was written stays whole."""
+    if shutil.which("unshare") is None:
+        pytest.skip("unshare (util-linux) is not installed")
+    imgs, cal = _images(tmp_path / "imgs", n=6, size=(360, 640)), _calib(tmp_path / "c.yaml", CALIB.replace(
+        "width: 64, height: 36", "width: 640, height: 360"))
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    script = (f"mount -t tmpfs -o size=300k tmpfs {disk} || exit 77; "
+              f"{sys.executable} -m twin run {imgs} --calib {cal} --out {disk}/o --stages lanes --debug --quiet; "
+              f"echo rc=$?; {sys.executable} -c 'import json; json.load(open(\"{disk}/o/run.json\"))' && echo run.json whole")
+    res = subprocess.run(["unshare", "-m", "sh", "-c", script], capture_output=True, text=True, timeout=300)
+    if res.returncode == 77 or "Operation not permitted" in res.stderr:
+        pytest.skip(f"cannot mount a small file system here: {res.stderr.strip()[:200]}")
+    lines = res.stderr.strip().splitlines()
+    assert "rc=1" in res.stdout and len(lines) == 1 and "No space left on device" in lines[0], res.stderr
+    assert "Traceback" not in res.stderr and "run.json whole" in res.stdout, res.stdout

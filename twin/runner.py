@@ -305,10 +305,14 @@ class Runner:
                 raise
             raise StageError(str(e)) from None
         except Exception as e:  # noqa: BLE001 - reported with frame and stage, run kept
-            atomic_write_text(self.out / "error.log", traceback.format_exc())
             said = " ".join(str(e).split())  # one line, whatever the library's message looked like
+            try:
+                atomic_write_text(self.out / "error.log", traceback.format_exc())
+                where = f"traceback in {self.out / 'error.log'}"
+            except OSError:  # the disk that made the stage fail may not take the log either
+                where = "no traceback: the run folder takes no more files"
             raise StageError(f"stage '{stage.name}' failed on frame {f.index}: {type(e).__name__}: {said} "
-                             f"(traceback in {self.out / 'error.log'})") from None
+                             f"({where})") from None
         ms = (time.perf_counter() - t0) * 1e3
         self.timings.add(stage.name, ms)
         self._stage_ms += ms
