@@ -74,8 +74,6 @@ def read_kv(path: Path) -> dict[str, np.ndarray]:
 
 
 def _from_projection(P: np.ndarray, width: int, height: int, right: np.ndarray | None) -> Calibration:
-    if not np.isfinite(P).all() or (right is not None and not np.isfinite(right).all()):
-        raise ValueError("a projection matrix holds a number that is not finite")
     P = P.reshape(3, 4)
     intr = Intrinsics(float(P[0, 0]), float(P[1, 1]), float(P[0, 2]), float(P[1, 2]), width, height)
     cam = Camera.mounted(intr, KITTI_CAMERA_HEIGHT)
@@ -99,6 +97,8 @@ def load_kitti(path: str | Path, width: int, height: int, camera: int = 2) -> Ca
             for k in (key, rkey):
                 if k in kv and kv[k].size != 12:
                     raise InputError(f"{path}: {k} has {kv[k].size} numbers, a projection matrix has 12")
+                if k in kv and not np.isfinite(kv[k]).all():
+                    raise InputError(f"{path}: {k} holds a number that is not finite")
             try:
                 return _from_projection(kv[key], width, height, kv.get(rkey))
             except ValueError as e:
