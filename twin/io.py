@@ -67,6 +67,17 @@ def dumps(obj: Any) -> str:
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), allow_nan=False) + "\n"
 
 
+def read_json_object(path: str | Path) -> dict:
+    """The JSON object a file holds; ValueError naming the file when it holds anything else."""
+    try:
+        doc = json.loads(Path(path).read_bytes())
+    except (ValueError, UnicodeDecodeError) as e:
+        raise ValueError(f"{path} is not valid JSON ({e})") from None
+    if not isinstance(doc, dict):
+        raise ValueError(f"{path} does not hold a JSON object")
+    return doc
+
+
 def write_json(path: str | Path, obj: Any) -> None:
     atomic_write_text(path, dumps(obj))
 

@@ -37,7 +37,7 @@ from tqdm import tqdm
 
 from . import __version__
 from .errors import InputError
-from .io import atomic_write_bytes, atomic_write_text, dumps, write_image, write_json
+from .io import atomic_write_bytes, atomic_write_text, dumps, read_json_object, write_image, write_json
 from .schema import SCHEMA_VERSION, Frame
 from .sources import Source
 from .state import decode, encode
@@ -234,12 +234,9 @@ class Runner:
         if not p.is_file():
             return {}
         try:
-            doc = json.loads(p.read_bytes())
-        except (ValueError, UnicodeDecodeError) as e:
-            raise InputError(f"{p}: not a twin checkpoint ({e}); delete it to recompute") from None
-        if not isinstance(doc, dict):
-            raise InputError(f"{p}: not a twin checkpoint; delete it to recompute")
-        return doc
+            return read_json_object(p)
+        except ValueError as e:
+            raise InputError(f"not a twin checkpoint: {e}; delete it to recompute") from None
 
     def _restore(self, stage: Stage, i: int, encoded) -> None:
         try:

@@ -19,7 +19,6 @@ Convention:
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -27,6 +26,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from twin.io import read_json_object
 from twin.vocab import COCO80, VEHICLES
 
 __all__ = [
@@ -320,12 +320,7 @@ def open_checked(model_path: str | Path, threads: int = 2):
         raise FileNotFoundError(f"model not found: {model_path}")
     if not prov_path.is_file():
         raise FileNotFoundError(f"model provenance file not found: {prov_path}")
-    try:
-        provenance = json.loads(prov_path.read_text())
-    except (ValueError, UnicodeDecodeError) as e:
-        raise ValueError(f"model provenance file {prov_path} is not valid JSON ({e})") from None
-    if not isinstance(provenance, dict):
-        raise ValueError(f"model provenance file {prov_path} does not hold a JSON object")
+    provenance = read_json_object(prov_path)
     expected = provenance.get("onnx_sha256")
     actual = _sha256(model_path)
     if actual != expected:
