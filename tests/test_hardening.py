@@ -317,3 +317,42 @@ def test_full_disk_is_one_line(tmp_path):
     lines = res.stderr.strip().splitlines()
     assert "rc=1" in res.stdout and len(lines) == 1 and "No space left on device" in lines[0], res.stderr
     assert "Traceback" not in res.stderr and "run.json whole" in res.stdout, res.stdout
+
+
+def test_calibration_at_another_resolution_is_scaled_or_refused(tmp_path, capfd):
+    cal = _calib(tmp_path / "c.yaml", CALIB.replace("width: 64, height: 36", "width: 128, height: 72")
+                 .replace("fx: 50.0, fy: 48.0, cx: 31.5, cy: 17.0", "fx: 100.0, fy: 96.0, cx: 63.5, cy: 35.5"))
+    out = tmp_path / "o"
+    assert main(["run", str(_images(tmp_path / "imgs")), "--calib", str(cal), "--out", str(out), "--stages", "lanes",
+                 "--quiet"]) == 0
+    assert "scaled by 0.5" in capfd.readouterr().err
+    k = json.loads((out / "frames" / "000000.json").read_text())["camera"]["intrinsics"]
+    assert (k["width"], k["height"], k["fx"], k["fy"]) == (64, 36, 50.0, 48.0) and abs(k["cx"] - 31.5) < 1e-9
+    _one_line_error(capfd, ["run", _images(tmp_path / "wide", size=(40, 64)), "--calib", cal, "--out",
+                            tmp_path / "o2", "--stages", "lanes"], "another aspect ratio")
+
+
+@pytest.mark.parametrize("fps", ["0", "-5", "nan"])
+def test_bad_fps(fps, tmp_path, capfd):
+    _one_line_error(capfd, ["run", _images(tmp_path / "imgs"), "--calib", _calib(tmp_path / "c.yaml"),
+                            "--out", tmp_path / "o", "--fps", fps], "--fps")
+
+
+def test_folder_without_times_says_so_and_records_the_rate(tmp_path, capfd):
+    out = tmp_path / "o"
+    argv = ["run", str(_images(tmp_path / "imgs")), "--calib", str(_calib(tmp_path / "c.yaml")), "--out", str(out),
+            "--stages", "lanes", "--quiet"]
+    assert main(argv) == 0
+    assert "has no frame times: the run assumed 10 fps" in capfd.readouterr().err
+    source = json.loads((out / "run.json").read_text())["config"]["source"]
+    assert (source["timing"], source["fps"]) == ("assumed", 10.0)
+    assert main(argv[:-1] + ["--fps", "36", "--force", "--quiet"]) == 0
+    assert "assuming" not in capfd.readouterr().err
+    frame = json.loads((out / "frames" / "000001.json").read_text())
+    assert abs(frame["timestamp"] - 1 / 36) < 1e-12
+
+
+def test_times_going_backwards(tmp_path, capfd):
+    seq = _odometry(tmp_path)
+    (seq / "times.txt").write_text("0.0\n0.2\n0.1\n")
+    _one_line_error(capfd, ["run", seq, "--out", tmp_path / "o"], "do not increase at frame 2")

@@ -88,4 +88,6 @@ def calibrate_chessboard(items: list[str], board_text: str, square: float, out: 
     print(f"board found in {len(used)}/{len(files)} images; RMS reprojection error {rms:.3f} px")
     print(f"fx={intr.fx:.2f} fy={intr.fy:.2f} cx={intr.cx:.2f} cy={intr.cy:.2f} dist={np.round(dist.ravel(), 4).tolist()}")
     print(f"wrote {out}")
+    print(f"note: a chessboard measures the lens, not the mounting: camera height {height} m and pitch {pitch} rad "
+          "are what --height and --pitch said; measure them on the car, they set every range on the road")
     return cal

@@ -84,11 +84,14 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     if args.limit is not None and args.limit < 1:
         raise InputError(f"--limit must be at least 1, got {args.limit}")
-    source = open_source(args.source, args.calib, args.kind)
+    source = open_source(args.source, args.calib, args.kind, fps=args.fps)
     stages = build_stages(args.stages, args.set)
     summary = Runner(source, args.out, stages, debug=args.debug, force=args.force).run(
         progress=not args.quiet, limit=args.limit)
     _print_summary(summary)
+    if source.timing == "assumed":  # said once, after the run: an error stays the one line on stderr
+        print(f"twin: warning: {source.path} has no frame times: the run assumed {source.fps:g} fps "
+              "(pass --fps to set the rate; run.json records it)", file=sys.stderr)
     return 0
 
 
@@ -217,6 +220,8 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument("--set", action="append", default=[], metavar="STAGE.OPTION=VALUE", help="stage option")
     r.add_argument("--debug", action="store_true", help="write per-stage debug images")
     r.add_argument("--limit", type=int, help="process only the first N frames")
+    r.add_argument("--fps", type=float, help="frame rate of the source, for image folders without frame times "
+                                             "(overrides any timing the source has)")
     r.add_argument("--force", action="store_true", help="replace a run made with another configuration")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=cmd_run)

@@ -8,7 +8,9 @@ one (KITTI, synthetic) or from ``--calib FILE``.
 from __future__ import annotations
 
 import json
+import math
 import re
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -18,6 +20,7 @@ import numpy as np
 
 from . import calib as calib_io
 from .calib import Calibration
+from .geometry import Camera
 from .errors import InputError
 from .io import native_stderr
 from .kitti import FRAME_INTERVAL, read_oxts
@@ -80,6 +83,17 @@ class Source:
     fps: float = 10.0
     ego: list[dict | None] | None = None
     per_frame_calib: list[Calibration] | None = None
+    # where the frame times come from: a layout's file, the container, --fps, or "assumed"
+    # (no timing information anywhere: ``fps`` is a guess, and the run says so)
+    timing: str = "assumed"
+
+    def __post_init__(self) -> None:
+        ts = self.timestamps
+        if ts is not None:
+            back = next((i for i in range(1, len(ts)) if not ts[i] > ts[i - 1]), None)
+            if back is not None:
+                raise InputError(f"{self.path}: the frame times do not increase at frame {back} "
+                                 f"({ts[back - 1]:.6f} s, then {ts[back]:.6f} s; from {self.timing})")
 
     def __len__(self) -> int:
         return len(self.left)
@@ -110,7 +124,12 @@ class Source:
 
     def describe(self) -> dict:
         return {"path": str(self.path), "kind": self.kind, "frames": len(self),
-                "stereo": self.right is not None}
+                "stereo": self.right is not None, "timing": self.timing} | \
+            ({} if self.timestamps else {"fps": self.fps})
+
+    def with_fps(self, fps: float) -> None:
+        """Frames ``1 / fps`` apart, whatever the source said (``--fps``)."""
+        self.timestamps, self.fps, self.timing = None, float(fps), "--fps"
 
     def check(self) -> None:
         """Fail early on the first frame: decodable, left/right sizes agree with calibration."""
@@ -124,6 +143,17 @@ class Source:
             rh, rw = read_image(self.right[0]).shape[:2]
             if (rw, rh) != (w, h):
                 raise InputError(f"{self.path}: left images are {w}x{h} but right images are {rw}x{rh}")
+        k = self.calib.camera.intrinsics
+        if (k.width, k.height) != (w, h) and self.per_frame_calib is None:
+            if abs(k.width / k.height - w / h) > 0.01 * w / h:
+                raise InputError(f"{self.path}: images are {w}x{h} but the calibration is for {k.width}x{k.height} "
+                                 "(another aspect ratio: calibrate at this size)")
+            # the same camera at another resolution: its intrinsics scale with the image
+            s = w / k.width
+            cam = Camera(k.scaled(s), self.calib.camera.T_ego_cam)
+            self.calib = Calibration(cam, self.calib.baseline, self.calib.doffs)
+            print(f"twin: the calibration is for {k.width}x{k.height}, the images are {w}x{h}: its intrinsics "
+                  f"are scaled by {s:.4g}", file=sys.stderr)
         k = self.calib.camera.intrinsics
         if (k.width, k.height) != (w, h):
             raise InputError(f"{self.path}: images are {w}x{h} but the calibration is for {k.width}x{k.height}")
@@ -145,7 +175,8 @@ class VideoSource(Source):
         fps = cap.get(cv2.CAP_PROP_FPS) or 30.0
         h, w = first.shape[:2]
         self._cap, self._pos, self._first = cap, 1, first
-        super().__init__(path, "video", [path] * max(n, 1), calib_io.load(calib_file, w, h), fps=fps)
+        super().__init__(path, "video", [path] * max(n, 1), calib_io.load(calib_file, w, h), fps=fps,
+                         timing="container" if cap.get(cv2.CAP_PROP_FPS) else "assumed")
 
     def _read(self, i: int) -> np.ndarray:
         if i == 0:
@@ -235,7 +266,7 @@ class TrackingLabelsSource(Source):
         n = len(ego) if ego else last + 1
         cal = calib_io.load(root / "calib" / f"{seq}.txt", width, height)
         super().__init__(root / "label_02" / f"{seq}.txt", "kitti-tracking-labels", [Path()] * n, cal,
-                         timestamps=[i * FRAME_INTERVAL for i in range(n)], ego=ego)
+                         timestamps=[i * FRAME_INTERVAL for i in range(n)], ego=ego, timing="KITTI's 10 Hz")
 
     def frame(self, i: int) -> FrameInput:
         f = super().frame(i)
@@ -267,7 +298,7 @@ def open_synthetic(path: Path, calib_file: Path | None) -> Source:
         for f in left:
             t = truth / f"{f.stem}.json"
             ego.append(json.loads(t.read_text()).get("ego") if t.is_file() else None)
-    return Source(path, "synthetic", left, cal, right, fps=fps, ego=ego)
+    return Source(path, "synthetic", left, cal, right, fps=fps, ego=ego, timing="synth.json")
 
 
 def open_odometry(path: Path, calib_file: Path | None) -> Source:
@@ -287,7 +318,8 @@ def open_odometry(path: Path, calib_file: Path | None) -> Source:
                              f"for each of the {len(left)} frames")
         ego = _ego_from_poses(p[: len(left)], times[: len(left)])
     ts = [float(times[i]) for i in ids] if times is not None else None
-    return Source(path, "kitti-odometry", left, cal, right, timestamps=ts, ego=ego)
+    return Source(path, "kitti-odometry", left, cal, right, timestamps=ts, ego=ego,
+                  timing="times.txt" if ts is not None else "assumed")
 
 
 def open_tracking(path: Path, calib_file: Path | None) -> Source:
@@ -304,7 +336,7 @@ def open_tracking(path: Path, calib_file: Path | None) -> Source:
         oxts = _ego_from_oxts(read_oxts(oxts_file))
         ego = [oxts[i] if i < len(oxts) else None for i in ids]
     return Source(path, "kitti-tracking", left, cal, right, timestamps=[i * FRAME_INTERVAL for i in ids],
-                  ego=ego)
+                  ego=ego, timing="KITTI's 10 Hz")
 
 
 def open_raw(path: Path, calib_file: Path | None) -> Source:
@@ -319,7 +351,32 @@ def open_raw(path: Path, calib_file: Path | None) -> Source:
                      if p.is_file()), date / "calib_cam_to_cam.txt")
     cal = _calib_or(cal_file, calib_file, left[0])
     ids = _frame_ids(left)
-    return Source(path, "kitti-raw", left, cal, right, timestamps=[i * FRAME_INTERVAL for i in ids])
+    stamps = path / "image_02" / "timestamps.txt"
+    if stamps.is_file():
+        ts = _read_stamps(stamps)
+        if len(ts) <= max(ids):
+            raise InputError(f"{stamps}: {len(ts)} times, but the images run to frame {max(ids)}")
+        return Source(path, "kitti-raw", left, cal, right, timestamps=[ts[i] - ts[0] for i in ids],
+                      timing="timestamps.txt")
+    return Source(path, "kitti-raw", left, cal, right, timestamps=[i * FRAME_INTERVAL for i in ids],
+                  timing="KITTI's 10 Hz")
+
+
+def _read_stamps(path: Path) -> list[float]:
+    """Seconds of KITTI raw ``timestamps.txt`` lines (``2011-09-26 13:02:25.964389445``)."""
+    from datetime import datetime
+
+    out = []
+    for n, line in enumerate(path.read_text().splitlines()):
+        if not line.strip():
+            continue
+        day, _, frac = line.strip().partition(".")
+        try:
+            t = datetime.strptime(day, "%Y-%m-%d %H:%M:%S").timestamp()
+            out.append(t + (float("0." + frac) if frac else 0.0))
+        except ValueError:
+            raise InputError(f"{path}:{n + 1}: expected 'YYYY-MM-DD HH:MM:SS.fraction'") from None
+    return out
 
 
 def open_object(path: Path, calib_file: Path | None) -> Source:
@@ -330,7 +387,8 @@ def open_object(path: Path, calib_file: Path | None) -> Source:
     per_frame = []
     for f in left:
         per_frame.append(_calib_or(path / "calib" / f"{f.stem}.txt", calib_file, f))
-    return Source(path, "kitti-object", left, per_frame[0], right, per_frame_calib=per_frame)
+    return Source(path, "kitti-object", left, per_frame[0], right, per_frame_calib=per_frame,
+                  timing="unrelated stills")
 
 
 def open_images(path: Path, calib_file: Path | None) -> Source:
@@ -375,8 +433,12 @@ OPENERS: dict[str, Callable[[Path, Path | None], Source]] = {
 }
 
 
-def open_source(path: str | Path, calib_file: str | Path | None = None, kind: str | None = None) -> Source:
-    """Open ``path`` as a frame source (kind auto-detected unless given)."""
+def open_source(path: str | Path, calib_file: str | Path | None = None, kind: str | None = None,
+                fps: float | None = None) -> Source:
+    """Open ``path`` as a frame source (kind auto-detected unless given); ``fps`` sets the
+    frame rate, whatever timing the source has."""
+    if fps is not None and not (math.isfinite(fps) and fps > 0):
+        raise InputError(f"--fps must be a positive number of frames per second, got {fps}")
     path = Path(path).absolute()
     cf = Path(calib_file) if calib_file else None
     if cf is not None and not cf.is_file():
@@ -388,6 +450,8 @@ def open_source(path: str | Path, calib_file: str | Path | None = None, kind: st
         raise InputError(f"unknown source kind '{kind}' (one of {', '.join(KINDS)})")
     try:
         src: Source = VideoSource(path, cf) if kind == "video" else OPENERS[kind](path, cf)
+        if fps is not None:
+            src.with_fps(fps)
         src.check()
     except (OSError, ValueError, KeyError, IndexError, TypeError, AttributeError) as e:
         # a layout's file missing or malformed (e.g. --kind synthetic on an image folder)
