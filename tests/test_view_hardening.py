@@ -428,3 +428,17 @@ def test_second_rerun_serve_gets_its_own_ports(run):
         first.stop()
         if second is not None:
             second.stop()
+
+
+def test_assumed_frame_times_are_shown(image_folder, calib_file, tmp_path):
+    from twin.runner import Runner
+    from twin.sources import open_source
+
+    out = tmp_path / "run"
+    Runner(open_source(image_folder, calib_file), out, []).run(progress=False)
+    note = RunFolder(out).timing_note
+    assert note is not None and "assumed (10 fps)" in note
+    record_run(out, tmp_path / "t.rrd")  # logged beside the events
+    assert (tmp_path / "t.rrd").stat().st_size > 0
+    Runner(open_source(image_folder, calib_file, fps=30.0), tmp_path / "run30", []).run(progress=False)
+    assert RunFolder(tmp_path / "run30").timing_note is None

@@ -218,6 +218,8 @@ class RecordingWriter:
         rr = self.rr
         self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         self.rec.log("world/ego", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        if self.run.timing_note:  # beside the events, for the whole recording
+            self.rec.log("events/timing", rr.TextLog(self.run.timing_note, level="WARN"), static=True)
         ego = self.meshes.get("car")
         if ego is not None:
             self.rec.log("world/ego/vehicle", rr.Transform3D(translation=EGO_MESH_OFFSET), static=True)

@@ -184,6 +184,18 @@ class RunFolder:
     def name(self) -> str:
         return self.root.resolve().name
 
+    @cached_property
+    def timing_note(self) -> str | None:
+        """A line for the viewers when the run's frame times were not measured (run.json
+        ``config.source.timing``): speeds then rest on an assumed frame rate."""
+        cfg = self.run_json.get("config")
+        src = cfg.get("source") if isinstance(cfg, dict) else None
+        if not isinstance(src, dict) or src.get("timing") != "assumed":
+            return None
+        fps = src.get("fps")
+        rate = f"{fps:g} fps" if isinstance(fps, (int, float)) else "a guessed rate"
+        return f"frame times assumed ({rate}): the source has none, so speeds are only as right as that rate"
+
 
 def _resolved(path: Path) -> Path | None:
     try:

@@ -609,7 +609,8 @@ class ViserTwin:
         events = "".join(f"\n- {e.kind}: {e.message}" for e in frame.events)
         self.info.content = (f"**frame {frame.index}** ({i + 1}/{len(self.frames)}) · t = {frame.timestamp:.2f} s  \n"
                              f"ego {speed} · {len(frame.objects)} objects · {len(frame.lanes)} lanes · "
-                             f"{len(frame.traffic_lights)} lights · {len(frame.signs)} signs{events}")
+                             f"{len(frame.traffic_lights)} lights · {len(frame.signs)} signs{events}"
+                             + (f"  \n*{self.run.timing_note}*" if self.run.timing_note else ""))
         if self.selected:
             self._show_pick()
 
