@@ -69,9 +69,12 @@ class Lift(Stage):
             items = items[items.has("box")]
             pos, _ = lift_mounted(cam, items.xyxy, mount, part)
             out[key] = rows(items.key, position=[_vec(p) for p in pos])
-        shown = [r | {"center": ctr, "size": sz, "confidence": cf} for r, ctr, sz, cf in zip(objs.to_rows(), centre, size, conf)]
+        def shown() -> list[dict]:  # the lifted rows, built only when a debug image is drawn
+            return [r | {"center": ctr, "size": sz, "confidence": cf}
+                    for r, ctr, sz, cf in zip(objs.to_rows(), centre, size, conf)]
+
         if ctx.frame.load_image is not None:
             rng = lambda o: f"{o['cls']} {np.hypot(*o['center'][:2]):.1f} m"  # noqa: E731
-            ctx.debug("bottom_points", lambda: draw_boxes(ctx.frame.image, shown, rng, bottom_points=True))
-        ctx.debug("bev", lambda: bev_view(shown, label=lambda o: o["cls"]))
+            ctx.debug("bottom_points", lambda: draw_boxes(ctx.frame.image, shown(), rng, bottom_points=True))
+        ctx.debug("bev", lambda: bev_view(shown(), label=lambda o: o["cls"]))
         return out

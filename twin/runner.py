@@ -297,9 +297,9 @@ class Runner:
         t0 = time.perf_counter()
         try:
             frag = stage.process(ctx)
-        except (InputError, MissingProduct) as e:
-            if isinstance(e, InputError):
-                raise
+        except InputError:
+            raise
+        except MissingProduct as e:
             raise StageError(str(e)) from None
         except Exception as e:  # noqa: BLE001 - reported with frame and stage, run kept
             said = " ".join(str(e).split())  # one line, whatever the library's message looked like
