@@ -10,7 +10,7 @@ DATA_DIR is a KITTI odometry sequence (``image_2/``, ``image_3/``, ``calib.txt``
   fundamental-matrix background (:func:`stages.flow.analyse`), and the grey images the
   stage keeps for box tracks;
 - **ego**: metric ego motion (stereo odometry on the flow when the source is stereo,
-  else the monocular road flow);
+  else the road's homography from the previous frame's);
 - **classify**: corner tracks in the boxes (:func:`stages.flow.box_tracks`), box scoring
   (:func:`stages.flow.box_motion`) and the per-track test for
   ``--boxes`` synthetic road objects spread over the road ahead (the odometry layout has
@@ -38,7 +38,7 @@ def main() -> None:
     from twin.lifting import lift_ground, measurement_cov
     from twin.sources import open_source
     from twin.stages.box_flow import box_motion, box_tracks
-    from twin.stages.ego import DenseGuess, EgoConfig, flow_odometry, stereo_odometry
+    from twin.stages.ego import DenseGuess, EgoConfig, camera_to_ego, road_mask, road_motion, stereo_odometry
     from twin.stages.flow import FlowConfig, FlowEngine, analyse
     from twin.stages.motion import MotionClassifier, MotionConfig, flow_velocity
     from twin.vocab import SIZE_PRIORS
@@ -76,8 +76,11 @@ def main() -> None:
     lifted = lift_ground(cam, boxes, np.tile(SIZE_PRIORS["car"], (len(boxes), 1)), np.zeros(len(boxes), bool))
 
     parts: dict[str, list[float]] = {"flow": [], "ego": [], "classify": [], "total": []}
+    ecfg = EgoConfig()
+    masks = road_mask(cam, ecfg.road_range, ecfg.road_width / 2), road_mask(cam, 3 * ecfg.road_range, ecfg.road_width / 2)
     for _ in range(args.repeats):
         clf = MotionClassifier(MotionConfig())
+        prior = None
         for i in range(1, n):
             (p, _), (c, cr) = imgs[i - 1], imgs[i]
             dt = frames[i].timestamp - frames[i - 1].timestamp or 0.1
@@ -86,11 +89,17 @@ def main() -> None:
             fr.grey, fr.prev_grey = grey(c), grey(p)  # as the flow stage keeps them for the box tracks
             t1 = time.perf_counter()
             if cr is not None and cal.baseline:
-                est = stereo_odometry(c, cr, p, cal, dt, EgoConfig(), boxes, fr, guess)
-            else:
-                est = flow_odometry(p, c, cam, dt, EgoConfig(), fr, boxes)
+                est = stereo_odometry(c, cr, p, cal, dt, ecfg, boxes, fr, guess)
+                speed, yaw_rate = (est.speed, est.yaw_rate) if est is not None else (0.0, 0.0)
+            else:  # the mono method on the road outside the boxes, as the ego stage runs it
+                m = [x.copy() for x in masks]
+                for x in m:
+                    for x1, y1, x2, y2 in np.round(boxes).astype(int):
+                        x[max(y1, 0):y2 + 1, max(x1, 0):x2 + 1] = 0
+                rm = road_motion(fr.prev_grey, fr.grey, cam, m[0], m[1], prior, ecfg, np.random.default_rng(i))
+                prior = rm.H if rm is not None else None
+                speed, yaw_rate = camera_to_ego(cam, rm.motion, dt) if rm is not None else (0.0, 0.0)
             t2 = time.perf_counter()
-            speed, yaw_rate = (est.speed, est.yaw_rate) if est is not None else (0.0, 0.0)
             clf.advance(frames[i].timestamp, {"speed": speed, "yaw_rate": yaw_rate})
             motion = EgoMotion.from_ego(cam, dt, speed, yaw_rate)
             tracks = box_tracks(fr.grey, fr.prev_grey, boxes, fr.flow, fr.scale)

@@ -36,22 +36,34 @@ from twin.errors import InputError
 from twin.geometry import Camera
 from twin.stage import Context, Stage, StageConfig, option
 
-from twin.flowfield import EgoMotion, grey, grid_points, sample_flow
+from twin.flowfield import EgoMotion, grey, sample_flow
+from twin.products import GroundPlane
 
-LK = dict(winSize=(21, 21), maxLevel=4, criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
+LK_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
+ROAD_LK_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 10, 0.03)  # pre-warped: small residual motion
 
 
 @dataclass
 class EgoConfig(StageConfig):
-    method: str = "auto"  # auto (stereo when the source has a right image, else flow) | stereo | flow
+    method: str = option("auto", choices=("auto", "stereo", "mono"))  # auto: stereo with a right image, else mono
     force: bool = False  # estimate even when the source gives the ego motion
-    max_features: int = option(600, 1)  # flow method without the flow stage: road corners tracked
     cell: int = option(24, 1)  # px at 1242 px image width (KITTI), in proportion at others: one feature per cell (stereo)
     quality: float = option(0.02, 0, 1)  # corner strength relative to the image's strongest (99th percentile)
     max_depth: float = option(60.0, gt=0)  # m: farther stereo points are left out
     reprojection: float = option(1.0, gt=0)  # px, PnP RANSAC threshold
-    min_inliers: int = option(20, 4)  # (PnP needs 4 points)
-    road_range: float = option(25.0, gt=0)  # m: road points farther away are left out (flow method)
+    min_inliers: int = option(20, 4)  # (PnP and a homography need 4 points)
+    road_range: float = option(30.0, gt=0)  # m: the road region ahead tracked by the mono method ...
+    road_width: float = option(8.0, gt=0)  # m: ... and its width
+    road_features: int = option(300, 4)  # corners tracked in it
+    ransac: float = option(1.0, gt=0)  # px, road homography RANSAC threshold
+    max_tilt: float = option(0.15, gt=0, lt=1.5)  # rad: a plane tilted more from the calibrated road is not the road
+    static_px: float = option(1.5, 0)  # px: a feature match that moved less stays with the camera (mono start)
+    still: float = option(0.05, 0)  # m between frames: below it the road's tilt is not measured
+    plane_travel: float = option(0.5, 0)  # m between frames: a shorter drive does not measure the road's tilt
+    ground_smoothing: float = option(0.2, gt=0, hi=1)  # weight of a frame's road normal in the smoothed one
+    accel: float = option(3.0, gt=0)  # m/s²: how fast the speed may change (filter)
+    yaw_accel: float = option(0.3, gt=0)  # rad/s²: how fast the yaw rate may change (filter)
+    max_sigma: float = option(1.0, gt=0)  # m/s: a speed less certain than this is not written
 
 
 @dataclass
@@ -79,20 +91,6 @@ def camera_to_ego(camera: Camera, motion: EgoMotion, dt: float) -> tuple[float, 
     return sign * dist / dt, dpsi / dt
 
 
-def _track(a: np.ndarray, b: np.ndarray, pts: np.ndarray, fb_max: float | None = 0.5, win: int = 21,
-           levels: int = 4) -> tuple[np.ndarray, np.ndarray]:
-    """Lucas-Kanade tracks of ``pts`` from image ``a`` into ``b``, with a forward-backward
-    check when ``fb_max`` is given."""
-    lk = dict(winSize=(win, win), maxLevel=levels, criteria=LK["criteria"])
-    p0 = pts.reshape(-1, 1, 2).astype(np.float32)
-    p1, st1, _ = cv2.calcOpticalFlowPyrLK(a, b, p0, None, **lk)
-    ok = st1.ravel() == 1
-    if fb_max is not None:
-        p0b, st2, _ = cv2.calcOpticalFlowPyrLK(b, a, p1, None, **lk)
-        ok &= (st2.ravel() == 1) & (np.linalg.norm((p0b - p0).reshape(-1, 2), axis=1) < fb_max)
-    return p1.reshape(-1, 2).astype(np.float64), ok
-
-
 def _box_mask(shape: tuple[int, int], boxes: np.ndarray | None, s: float = 1.0) -> np.ndarray | None:
     if boxes is None or not len(boxes):
         return None
@@ -102,23 +100,19 @@ def _box_mask(shape: tuple[int, int], boxes: np.ndarray | None, s: float = 1.0) 
     return mask
 
 
-def corners(img: np.ndarray, n: int, quality: float, min_distance: int, boxes: np.ndarray | None = None) -> np.ndarray:
-    """Shi-Tomasi corners ``(N, 2)`` outside ``boxes``."""
-    p = cv2.goodFeaturesToTrack(img, n, quality, min_distance, mask=_box_mask(img.shape[:2], boxes), blockSize=5)
-    return np.zeros((0, 2)) if p is None else p.reshape(-1, 2).astype(np.float64)
-
-
 def grid_corners(img: np.ndarray, cell: int = 24, rel_threshold: float = 0.02, boxes: np.ndarray | None = None,
-                 v_min: float = 0.0) -> np.ndarray:
+                 mask: np.ndarray | None = None) -> np.ndarray:
     """The strongest corner (minimum eigenvalue, on the half-resolution image) of each
-    ``cell`` x ``cell`` px cell, where it is at least ``rel_threshold`` of the image's
-    99th percentile: features spread over the whole image, weak road texture included."""
+    ``cell`` x ``cell`` px cell outside ``boxes`` and inside ``mask`` (uint8, 0 = left
+    out), where it is at least ``rel_threshold`` of the image's 99th percentile: features
+    spread over the whole image, weak road texture included."""
     small = cv2.pyrDown(img)
     eig = cv2.cornerMinEigenVal(small, 3, 3)
     m = _box_mask(small.shape[:2], boxes, 0.5)
     if m is not None:
         eig[m == 0] = 0
-    eig[: max(int(v_min / 2), 0)] = 0
+    if mask is not None:
+        eig[cv2.resize(mask, (eig.shape[1], eig.shape[0]), interpolation=cv2.INTER_NEAREST) == 0] = 0
     c = max(cell // 2, 2)
     H, W = (eig.shape[0] // c) * c, (eig.shape[1] // c) * c
     blocks = eig[:H, :W].reshape(H // c, c, W // c, c).transpose(0, 2, 1, 3).reshape(H // c, W // c, c * c)
@@ -142,7 +136,7 @@ def _refine(a: np.ndarray, b: np.ndarray, pts: np.ndarray, guess: np.ndarray, wi
             levels: int = 2) -> tuple[np.ndarray, np.ndarray]:
     """Lucas-Kanade from ``a`` into ``b`` started at ``guess`` (a dense flow's estimate):
     a couple of pyramid levels suffice, the expensive coarse search is done."""
-    lk = dict(winSize=(win, win), maxLevel=levels, criteria=LK["criteria"], flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+    lk = dict(winSize=(win, win), maxLevel=levels, criteria=LK_CRITERIA, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
     p1 = guess.reshape(-1, 1, 2).astype(np.float32).copy()
     p1, st, _ = cv2.calcOpticalFlowPyrLK(a, b, pts.reshape(-1, 1, 2).astype(np.float32), p1, **lk)
     p1 = p1.reshape(-1, 2).astype(np.float64)
@@ -216,135 +210,372 @@ def stereo_odometry(left: np.ndarray, right: np.ndarray, prev_left: np.ndarray, 
     return EgoEstimate(speed, yaw_rate, motion, int(len(inl)), "stereo")
 
 
-def fit_rigid_2d(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Least-squares rotation ``R`` and translation ``t`` with ``b ≈ R·a + t`` (Kabsch)."""
-    ca, cb = a.mean(axis=0), b.mean(axis=0)
-    H = (a - ca).T @ (b - cb)
-    U, _, Vt = np.linalg.svd(H)
-    D = np.diag([1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-    R = Vt.T @ D @ U.T
-    return R, cb - R @ ca
-
-
-def ransac_rigid_2d(a: np.ndarray, b: np.ndarray, tol: np.ndarray, iters: int = 200,
-                    rng: np.random.Generator | None = None) -> np.ndarray:
-    """Inlier mask of the best 2D rigid transform ``b ≈ R·a + t`` (per-point tolerance)."""
-    rng = rng or np.random.default_rng(0)
-    n = len(a)
-    best = np.zeros(n, bool)
-    for _ in range(iters):
-        i, j = rng.choice(n, 2, replace=False)
-        if np.linalg.norm(a[i] - a[j]) < 0.5:
-            continue
-        R, t = fit_rigid_2d(a[[i, j]], b[[i, j]])
-        m = np.linalg.norm(a @ R.T + t - b, axis=1) < tol
-        if m.sum() > best.sum():
-            best = m
-    return best
-
-
-def ground_odometry(uv_cur: np.ndarray, uv_prev: np.ndarray, camera: Camera, dt: float,
-                    max_range: float = 25.0, min_inliers: int = 20) -> EgoEstimate | None:
-    """Ego motion from road-pixel correspondences (current and previous pixels): both put
-    on the ground plane, a 2D rigid transform between them (RANSAC + least squares)."""
-    g1, hit1 = camera.pixel_to_ground(uv_cur)
-    g0, hit0 = camera.pixel_to_ground(uv_prev)
-    r1 = np.hypot(g1[:, 0] - camera.t[0], g1[:, 1] - camera.t[1])
-    ok = hit1 & hit0 & (r1 < max_range)
-    if ok.sum() < min_inliers:
-        return None
-    a, b = g1[ok, :2], g0[ok, :2]
-    # a pixel of flow noise moves a ground point by about r²/(f·h) along the range
-    tol = 0.05 + 1.0 * r1[ok] ** 2 / (camera.intrinsics.fy * camera.height)
-    m = ransac_rigid_2d(a, b, tol)
-    if m.sum() < min_inliers:
-        return None
-    R2, t2 = fit_rigid_2d(a[m], b[m])  # p_prev = R2 p_cur + t2 (ego frames)
-    Rz = np.eye(3)
-    Rz[:2, :2] = R2
-    Rec, tec = camera.R, camera.t
-    te = np.array([t2[0], t2[1], 0.0]) + tec - Rz @ tec  # the ground transform keeps the camera's mounting
-    motion = EgoMotion(Rec.T @ Rz @ Rec, Rec.T @ te)
-    speed, yaw_rate = camera_to_ego(camera, motion, dt)
-    return EgoEstimate(speed, yaw_rate, motion, int(m.sum()), "flow")
-
-
-def road_points(camera: Camera, stride: int = 12, margin: float = 12.0, max_range: float = 25.0,
-                boxes: np.ndarray | None = None) -> np.ndarray:
-    """Grid pixels that see the road ahead (below the horizon, within ``max_range``, in
-    a band ±8 m either side, outside object boxes)."""
-
+def road_mask(camera: Camera, far: float = 30.0, half_width: float = 4.0, margin: float = 0.04,
+              step: int = 4) -> np.ndarray:
+    """uint8 mask (255 = road) of the pixels whose rays meet the calibrated road within
+    ``far`` m ahead and ``half_width`` m either side, more than ``margin`` of the image
+    height below the horizon (the road there is foreshortened to nothing and mixes with
+    what stands on it). Tested on a ``step`` px grid, lens distortion included."""
     k = camera.intrinsics
-    uv = grid_points(k.width, k.height, stride, boxes)
-    uv = uv[uv[:, 1] > camera.horizon_v() + margin]
-    g, hit = camera.pixel_to_ground(uv)
-    keep = hit & (np.hypot(g[:, 0], g[:, 1]) < max_range) & (np.abs(g[:, 1]) < 8.0)
-    return uv[keep]
+    us, vs = np.arange(step / 2, k.width, step), np.arange(step / 2, k.height, step)
+    uu, vv = np.meshgrid(us, vs)
+    g, hit = camera.pixel_to_ground(np.column_stack((uu.ravel(), vv.ravel())))
+    with np.errstate(invalid="ignore"):
+        road = hit & (g[:, 0] < far) & (np.abs(g[:, 1]) < half_width)
+    road &= vv.ravel() > camera.horizon_v() + margin * k.height
+    small = road.reshape(uu.shape).astype(np.uint8) * 255
+    return cv2.resize(small, (k.width, k.height), interpolation=cv2.INTER_NEAREST)
 
 
-def flow_odometry(prev: np.ndarray, cur: np.ndarray, camera: Camera, dt: float, cfg: EgoConfig | None = None,
-                  flow=None, boxes: np.ndarray | None = None) -> EgoEstimate | None:
-    """Monocular ego motion from road flow: the flow stage's result when given, else
-    Lucas-Kanade on corners of the road region."""
-    cfg = cfg or EgoConfig()
-    if flow is not None:
-        uv = road_points(camera, max_range=cfg.road_range, boxes=boxes)
-        vec = sample_flow(flow.flow, uv, flow.scale).astype(np.float64)
-        return ground_odometry(uv, uv - vec, camera, dt, cfg.road_range, cfg.min_inliers)
-    gp, gc = grey(prev), grey(cur)
-    k = camera.intrinsics
-    mask = np.zeros(gp.shape[:2], np.uint8)
-    v0 = int(max(camera.horizon_v() + 8, 0))
-    mask[v0:, :] = 255
-    if boxes is not None:
-        for x1, y1, x2, y2 in np.round(boxes).astype(int):
-            mask[max(y1, 0):max(y2 + 1, 0), max(x1, 0):max(x2 + 1, 0)] = 0
-    p = cv2.goodFeaturesToTrack(gp, cfg.max_features, 0.005, 6, mask=mask, blockSize=5)
-    if p is None:
+def plane_homography(K: np.ndarray, motion: EgoMotion, normal: np.ndarray, height: float) -> np.ndarray:
+    """The homography ``x_prev ~ H·x_cur`` (pixels) that a camera motion induces on a plane
+    ``normal·X = height`` of the current camera frame: ``K (R + t·nᵀ/h) K⁻¹``."""
+    H = K @ (motion.R + np.outer(motion.t, normal) / height) @ np.linalg.inv(K)
+    return H / H[2, 2]
+
+
+def road_down(camera: Camera) -> np.ndarray:
+    """The calibrated road plane's normal in the camera frame (pointing down, to the road)."""
+    return camera.R.T @ np.array([0.0, 0.0, -1.0])
+
+
+def decompose_road(H: np.ndarray, K: np.ndarray, down: np.ndarray, height: float) -> tuple[EgoMotion, np.ndarray]:
+    """Camera motion (metres, from the camera ``height`` above the plane) and the plane's
+    normal from a road homography: of OpenCV's up to four decompositions, the one whose
+    normal is nearest the calibrated ``down``."""
+    n, Rs, ts, ns = cv2.decomposeHomographyMat(H, K)
+    best = max(range(n), key=lambda j: float(ns[j].ravel() @ down))
+    return EgoMotion(Rs[best], ts[best].ravel() * height), ns[best].ravel()
+
+
+def mask_rows(mask: np.ndarray) -> tuple[int, int]:
+    """The rows ``[v0, v1)`` that hold the mask."""
+    rows = np.flatnonzero(mask.any(axis=1))
+    return (int(rows[0]), int(rows[-1]) + 1) if len(rows) else (0, 0)
+
+
+def road_corners(img: np.ndarray, mask: np.ndarray, n: int) -> np.ndarray:
+    """About ``n`` corners ``(N, 2)`` spread over ``mask`` (:func:`grid_corners` with cells
+    sized to it), searched in its rows only."""
+    v0, v1 = mask_rows(mask)
+    if v1 - v0 < 8:
+        return np.zeros((0, 2))
+    cell = max(int(math.sqrt(np.count_nonzero(mask) / max(n, 1))), 4)
+    return grid_corners(img[v0:v1], cell, 0.005, mask=mask[v0:v1]) + [0.0, v0]
+
+
+def _apply(H: np.ndarray, p: np.ndarray) -> np.ndarray:
+    q = np.column_stack((p, np.ones(len(p)))) @ H.T
+    return q[:, :2] / q[:, 2:]
+
+
+def match_road(prev: np.ndarray, cur: np.ndarray, pts: np.ndarray, prior: np.ndarray, levels: int,
+               rows: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Where the road points ``pts`` of ``cur`` were in ``prev``: Lucas-Kanade into the
+    previous image warped onto the current one by the ``prior`` homography (what is left
+    is a small motion without the road's foreshortening), mapped back through it. Only
+    image ``rows`` (the road's) are warped and searched."""
+    v0, v1 = rows
+    shift = np.array([[1.0, 0, 0], [0, 1.0, v0], [0, 0, 1.0]])  # crop pixels -> image pixels
+    w = cur.shape[1]
+    warped = cv2.warpPerspective(prev, prior @ shift, (w, v1 - v0), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+    p0 = (pts - [0.0, v0]).reshape(-1, 1, 2).astype(np.float32)
+    lk = dict(winSize=(15, 15), maxLevel=levels, criteria=ROAD_LK_CRITERIA)
+    crop = cur[v0:v1]
+    p1, st, _ = cv2.calcOpticalFlowPyrLK(crop, warped, p0, None, **lk)
+    back, st2, _ = cv2.calcOpticalFlowPyrLK(warped, crop, p1, None, **lk)  # forward-backward check
+    ok = (st.ravel() == 1) & (st2.ravel() == 1) & (np.linalg.norm((back - p0).reshape(-1, 2), axis=1) < 0.5)
+    return _apply(prior @ shift, p1.reshape(-1, 2).astype(np.float64)), ok
+
+
+def _conditioner(p: np.ndarray) -> np.ndarray:
+    """Hartley's normalisation: centroid to the origin, mean distance √2."""
+    c = p.mean(axis=0)
+    s = math.sqrt(2) / max(float(np.sqrt(((p - c) ** 2).sum(axis=1)).mean()), 1e-12)
+    return np.array([[s, 0, -s * c[0]], [0, s, -s * c[1]], [0, 0, 1.0]])
+
+
+def homographies_dlt(a: np.ndarray, b: np.ndarray, subsets: np.ndarray) -> np.ndarray:
+    """Least-squares homographies ``b ~ H·a`` (normalised DLT, no robust loss), one per
+    row of index array ``subsets (S, M)``, in one batched SVD: the cheap fit for
+    resampled inliers. Returns ``(S, 3, 3)``."""
+    Ta, Tb = _conditioner(a), _conditioner(b)
+    x, y = (a @ Ta[:2, :2].T + Ta[:2, 2]).T
+    u, v = (b @ Tb[:2, :2].T + Tb[:2, 2]).T
+    o, z = np.ones_like(x), np.zeros_like(x)
+    rows = np.stack((np.column_stack((x, y, o, z, z, z, -u * x, -u * y, -u)),
+                     np.column_stack((z, z, z, x, y, o, -v * x, -v * y, -v))), axis=1)  # (N, 2, 9)
+    A = rows[subsets].reshape(len(subsets), -1, 9)
+    H = np.linalg.svd(A, full_matrices=False)[2][:, -1].reshape(-1, 3, 3)
+    H = np.linalg.inv(Tb) @ H @ Ta
+    return H / H[:, 2:, 2:]
+
+
+def feature_prior(prev: np.ndarray, cur: np.ndarray, camera: Camera, mask: np.ndarray, reach: np.ndarray,
+                  cfg: EgoConfig) -> np.ndarray | None:
+    """A starting road homography when no earlier frame gives one, for any motion: ORB
+    features of the road (``mask``) matched into the previous frame's road as far as it
+    may have come from (``reach``), RANSAC on the matches that moved. Matches that stay
+    put are left out: reflections on the windscreen and the bonnet do not move with the
+    road (a stopped car has no moving matches and no start: it is seen as still)."""
+    orb = cv2.ORB_create(1000, fastThreshold=5)
+    s = 0.5 if cur.shape[1] > 800 else 1.0  # a start needs no more: half size costs a quarter
+
+    def features(img: np.ndarray, m: np.ndarray) -> tuple:
+        if s != 1.0:
+            img = cv2.resize(img, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
+            m = cv2.resize(m, (img.shape[1], img.shape[0]), interpolation=cv2.INTER_NEAREST)
+        return orb.detectAndCompute(img, m)
+
+    (kc, dc), (kp, dp) = features(cur, mask), features(prev, reach)
+    if dc is None or dp is None or len(kc) < 2 or len(kp) < 2:
         return None
-    p0 = p.reshape(-1, 2).astype(np.float64)
-    p1, ok = _track(gp, gc, p0)
-    del k
-    return ground_odometry(p1[ok], p0[ok], camera, dt, cfg.road_range, cfg.min_inliers)
+    pairs = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(dc, dp, k=2)
+    good = [m[0] for m in pairs if len(m) == 2 and m[0].distance < 0.8 * m[1].distance]
+    a = np.array([kc[m.queryIdx].pt for m in good], np.float64).reshape(-1, 2) / s
+    b = np.array([kp[m.trainIdx].pt for m in good], np.float64).reshape(-1, 2) / s
+    moved = np.linalg.norm(a - b, axis=1) > cfg.static_px
+    if moved.sum() < cfg.min_inliers:
+        return None
+    k = camera.intrinsics
+    H, inl = cv2.findHomography(_undistort(k, a[moved]), _undistort(k, b[moved]), cv2.RANSAC, 3.0 * cfg.ransac,
+                                maxIters=1000, confidence=0.999)
+    return H if H is not None and inl.sum() >= cfg.min_inliers else None
+
+
+def _undistort(k, p: np.ndarray) -> np.ndarray:
+    if not k.distorted or not len(p):
+        return p
+    return cv2.undistortPoints(p.reshape(-1, 1, 2), k.K, np.asarray(k.dist), P=k.K).reshape(-1, 2)
+
+
+@dataclass
+class RoadMotion:
+    """The road plane's motion between two frames.
+
+    ``H`` maps current to previous undistorted pixels (``x_prev ~ H·x_cur``); ``motion``
+    is the camera's (``X_prev = R·X_cur + t``, m); ``normal`` the road's unit normal in the
+    current camera frame, pointing down to it (``None`` when the camera barely moved and
+    the plane cannot be told); ``samples`` the motions of half the inliers each, whose
+    spread is the estimate's uncertainty."""
+
+    H: np.ndarray
+    motion: EgoMotion
+    normal: np.ndarray | None
+    inliers: int
+    samples: list[EgoMotion]
+
+
+def road_motion(prev: np.ndarray, cur: np.ndarray, camera: Camera, mask: np.ndarray, reach: np.ndarray,
+                priors: list[np.ndarray], cfg: EgoConfig, rng: np.random.Generator) -> RoadMotion | None:
+    """The road homography between two grey frames from corners of the road region
+    (``mask``) tracked into the previous frame, RANSAC then least squares on the inliers,
+    decomposed with the camera height. It starts from the first of the ``priors`` that
+    leads to the road (the last frame's homography, the filtered speed's: the drive goes
+    on), else from :func:`feature_prior`, else from the still road; ``reach`` is the
+    previous frame's region the road may have come from."""
+    k = camera.intrinsics
+    K = k.K
+    pts = road_corners(cur, mask, cfg.road_features)
+    if len(pts) < cfg.min_inliers:
+        return None
+    rows = mask_rows(mask)
+
+    def fit(start: np.ndarray, passes: list[tuple[int, float]]) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        H = start
+        for levels, thr in passes:
+            prev_pts, ok = match_road(prev, cur, pts, H, levels, rows)
+            if ok.sum() < cfg.min_inliers:
+                return None
+            a, b = _undistort(k, pts[ok]), _undistort(k, prev_pts[ok])
+            H, inl = cv2.findHomography(a, b, cv2.RANSAC, thr, maxIters=500, confidence=0.999)
+            if H is None or inl.sum() < cfg.min_inliers:
+                return None
+        inl = inl.ravel().astype(bool)
+        return H, a[inl], b[inl]
+
+    down = road_down(camera)
+
+    def solve(H: np.ndarray) -> tuple[EgoMotion, np.ndarray | None] | None:
+        motion, normal = decompose_road(H, K, down, camera.height)
+        if float(np.linalg.norm(motion.t)) < cfg.still:
+            return motion, None  # hardly moved: the plane's tilt is not seen
+        if float(normal @ down) < math.cos(cfg.max_tilt):
+            return None  # not the road: a wall or a car's side
+        return motion, normal
+
+    found = best = None
+    for start in priors:
+        found = fit(start, [(1, cfg.ransac)])
+        best = solve(found[0]) if found is not None else None
+        if best is not None:
+            break
+    if best is None:
+        start = feature_prior(prev, cur, camera, mask, reach, cfg)
+        found = fit(start if start is not None else np.eye(3), [(3, 3.0 * cfg.ransac), (1, cfg.ransac)])
+        best = solve(found[0]) if found is not None else None
+    if best is None:
+        return None
+    H, a, b = found
+    halves = np.array([rng.permutation(len(a))[: len(a) // 2] for _ in range(6)])
+    samples = [sol[0] for sol in map(solve, homographies_dlt(a, b, halves)) if sol is not None]
+    return RoadMotion(H, best[0], best[1], int(len(a)), samples)
+
+
+@dataclass
+class SpeedFilter:
+    """A constant-velocity Kalman filter of the ego's speed and yaw rate (independent,
+    each a random walk driven by ``accel`` m/s² and ``yaw_accel`` rad/s²): smooth values
+    and their 1-sigma from noisy per-frame measurements, with a gate that refuses a
+    measurement far outside what the filter expects (a frame whose road was mostly a car)."""
+
+    x: np.ndarray  # (speed m/s, yaw rate rad/s)
+    var: np.ndarray  # their variances
+    refused: int = 0  # measurements refused in a row
+
+    def predict(self, dt: float, accel: float, yaw_accel: float) -> None:
+        self.var = self.var + np.array([accel, yaw_accel]) ** 2 * dt * dt
+
+    def update(self, z: np.ndarray, var: np.ndarray, gate: float = 4.0, reset_after: int = 3) -> bool:
+        """Fuse a measurement; refused (``False``) when it lies ``gate`` sigmas away, unless
+        ``reset_after`` were refused in a row (then the filter restarts from it)."""
+        if np.any((z - self.x) ** 2 > gate * gate * (self.var + var)):
+            self.refused += 1
+            if self.refused < reset_after:
+                return False
+            self.x, self.var = z.copy(), var.copy()
+        else:
+            gain = self.var / (self.var + var)
+            self.x = self.x + gain * (z - self.x)
+            self.var = (1 - gain) * self.var
+        self.refused = 0
+        return True
 
 
 class Ego(Stage):
-    """Metric ego speed and yaw rate: stereo visual odometry, or monocular road flow with the camera height."""
+    """Metric ego speed and yaw rate: stereo visual odometry, or the road plane's homography with the camera height."""
 
     name = "ego"
     Config = EgoConfig
     needs_previous = True
-    uses = ("objects.box", "flow")  # object boxes are left out; the flow stage's flow is used when it ran
-    provides = ("ego",)
+    stateful = True
+    state_types = (SpeedFilter,)
+    uses = ("objects.box", "flow")  # object boxes are left out; the flow stage's flow is used when it ran (stereo)
+    provides = ("ego", "ground")
 
     def __init__(self, config: EgoConfig | None = None) -> None:
         super().__init__(config)
-        if self.config.method not in ("auto", "stereo", "flow"):
-            raise InputError(f"unknown ego method '{self.config.method}' (auto, stereo or flow)")
+        if self.config.method not in ("auto", "stereo", "mono"):
+            raise InputError(f"unknown ego method '{self.config.method}' (auto, stereo or mono)")
         self.guess = DenseGuess()
+        self._masks: dict[tuple, np.ndarray] = {}  # road masks by camera: a cache, not state
+        self.load_state(None)
 
-    def estimate(self, ctx: Context) -> EgoEstimate | None:
+    def state_dict(self) -> dict:
+        return {"filter": self.filter, "prior": self.prior, "normal": self.normal}
+
+    def load_state(self, state: dict | None) -> None:
+        state = state or {}
+        self.filter: SpeedFilter | None = state.get("filter")
+        self.prior: np.ndarray | None = state.get("prior")  # last road homography
+        self.normal: np.ndarray | None = state.get("normal")  # smoothed road normal, camera frame
+
+    def _road_masks(self, camera: Camera, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The road region and, for the previous frame, where it may have come from (3x as
+        far), both without the object boxes."""
+        c = self.config
+        key = (camera.intrinsics, camera.T_ego_cam.tobytes(), c.road_range, c.road_width)
+        if key not in self._masks:
+            self._masks = {key: (road_mask(camera, c.road_range, c.road_width / 2),
+                                 road_mask(camera, 3 * c.road_range, c.road_width / 2))}
+        masks = self._masks[key]
+        if not len(boxes):
+            return masks
+        out = []
+        for m in masks:
+            m = m.copy()
+            for x1, y1, x2, y2 in np.round(boxes).astype(int):
+                m[max(y1, 0):max(y2 + 1, 0), max(x1, 0):max(x2 + 1, 0)] = 0
+            out.append(m)
+        return out[0], out[1]
+
+    def measure(self, ctx: Context, dt: float) -> tuple[EgoEstimate, np.ndarray] | None:
+        """This frame's measurement and its variances (speed, yaw rate)."""
         c = self.config
         f, p = ctx.frame, ctx.previous
-        if p is None or f.load_image is None or p.load_image is None:
-            return None
-        dt = f.timestamp - p.timestamp
-        if not dt > 0:
-            return None
         objects = ctx.objects
         boxes = objects.xyxy[objects.has("box")]
         method = c.method
         if method == "auto":
-            method = "stereo" if (f.calib.baseline and f.load_right is not None) else "flow"
+            method = "stereo" if (f.calib.baseline and f.load_right is not None) else "mono"
         if method == "stereo":
             if f.right is None:
                 raise InputError("ego method 'stereo' needs a stereo source (left and right images)")
-            return stereo_odometry(f.image, f.right, p.image, f.calib, dt, c, boxes, ctx.product("flow"), self.guess)
-        return flow_odometry(p.image, f.image, f.calib.camera, dt, c, ctx.product("flow"), boxes)
+            est = stereo_odometry(f.image, f.right, p.image, f.calib, dt, c, boxes, ctx.product("flow"), self.guess)
+            if est is None:
+                return None
+            # stereo odometry's frame-to-frame noise: about 1 % of the speed and 0.002 rad/s (KITTI odometry)
+            return est, np.array([(0.05 + 0.01 * abs(est.speed)) ** 2, 0.002 ** 2])
+        cam = f.calib.camera
+        priors = [] if self.prior is None else [self.prior]
+        if self.filter is not None:  # the drive as the filter expects it, on the road as last measured
+            down = road_down(cam) if self.normal is None else self.normal
+            motion = EgoMotion.from_ego(cam, dt, float(self.filter.x[0]), float(self.filter.x[1]))
+            priors.append(plane_homography(cam.intrinsics.K, motion, down, cam.height))
+        rm = road_motion(grey(p.image), grey(f.image), cam, *self._road_masks(cam, boxes), priors, c,
+                         np.random.default_rng(f.index))
+        if rm is None:
+            self.prior = None
+            return None
+        self.prior = rm.H
+        if rm.normal is not None and np.linalg.norm(rm.motion.t) >= c.plane_travel:
+            w = c.ground_smoothing
+            n = rm.normal if self.normal is None else (1 - w) * self.normal + w * rm.normal
+            self.normal = n / np.linalg.norm(n)
+        speed, yaw_rate = camera_to_ego(cam, rm.motion, dt)
+        samples = np.array([camera_to_ego(cam, m, dt) for m in rm.samples]).reshape(-1, 2)
+        # half-sample spread / √2 is the full sample's; floors for the model's own error
+        spread = samples.std(axis=0) / math.sqrt(2) if len(samples) >= 3 else np.array([1.0, 0.05])
+        var = np.maximum(spread, [0.15, 0.003]) ** 2
+        return EgoEstimate(speed, yaw_rate, rm.motion, rm.inliers, "mono"), var
 
     def process(self, ctx: Context) -> dict:
+        c = self.config
         given = ctx.frame.ego or {}
-        if given.get("speed") is not None and not self.config.force:
+        if given.get("speed") is not None and not c.force:
             return {}
-        est = self.estimate(ctx)
-        return {"ego": est.as_scene()} if est is not None else {}
+        f, p = ctx.frame, ctx.previous
+        if p is None or f.load_image is None or p.load_image is None or not f.timestamp - p.timestamp > 0:
+            self.filter, self.prior = None, None  # a new start: nothing carries over
+            return {}
+        dt = f.timestamp - p.timestamp
+        got = self.measure(ctx, dt)
+        out: dict = {}
+        if self.normal is not None:
+            plane = GroundPlane.from_normal(f.calib.camera, self.normal, "mono")
+            ctx.provide("ground", plane)
+            out["ground"] = plane.as_scene()
+        if got is None:
+            if self.filter is None:
+                return out
+            self.filter.predict(dt, c.accel, c.yaw_accel)
+            source = "mono" if c.method != "stereo" else "stereo"
+        else:
+            est, var = got
+            z = np.array([est.speed, est.yaw_rate])
+            if self.filter is None or est.source == "stereo":  # stereo is metric per frame: smoothing only lags
+                self.filter = SpeedFilter(z, var)
+            else:
+                self.filter.predict(dt, c.accel, c.yaw_accel)
+                self.filter.update(z, var)
+            source = est.source
+        if self.filter.var[0] > c.max_sigma ** 2:
+            self.filter = None  # coasted too long: say nothing rather than guess
+            return out
+        (speed, yaw_rate), sigma = self.filter.x, np.sqrt(self.filter.var)
+        if -2 * sigma[0] < speed < 0:
+            speed = 0.0  # a car does not roll back within the noise
+        out["ego"] = {"speed": round(float(speed), 4), "yaw_rate": round(float(yaw_rate), 5),
+                      "speed_sigma": round(float(sigma[0]), 4), "yaw_rate_sigma": round(float(sigma[1]), 5),
+                      "source": source}
+        return out

@@ -1,7 +1,8 @@
 """Lifting stage: 2D boxes to 3D positions on the ground plane.
 
 The midpoint of a box's bottom edge is where the object meets the road; its ray meets
-the ground plane (camera height and pitch from calibration). That point is the object's
+the ground plane (the road plane the ego stage measured this frame where it ran, else the
+calibrated camera height and pitch). That point is the object's
 *near* side, so the centre lies further along the viewing direction by the distance from
 a box's surface to its centre along that ray (class size priors, object aligned with the
 road). Traffic lights and signs hang at a mounting height instead of standing on the road.
@@ -42,7 +43,7 @@ class Lift(Stage):
     name = "lift"
     Config = LiftConfig
     consumes = ("objects.box", "objects.cls")
-    uses = ("objects.truncated", "traffic_lights.box", "signs.box")
+    uses = ("objects.truncated", "traffic_lights.box", "signs.box", "ground")  # ground: the measured road plane
     provides = ("objects.center", "objects.size", "objects.confidence", "lifted",
                 "traffic_lights.position", "signs.position")
 
@@ -52,7 +53,8 @@ class Lift(Stage):
 
     def process(self, ctx: Context) -> dict:
         c = self.config
-        cam = ctx.calib.camera
+        ground = ctx.product("ground")
+        cam = ground.camera(ctx.calib.camera) if ground is not None else ctx.calib.camera
         objs = ctx.objects
         objs = objs[objs.has("box")]
         res = lift_ground(cam, objs.xyxy, size_priors(objs.cls), objs.flag("truncated"), c.horizon_margin,

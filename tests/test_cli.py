@@ -62,7 +62,12 @@ def test_kitti_odometry_run_finds_calibration(tmp_path):
     assert twin("validate", out).stdout.startswith("10 frames valid")
     frame = json.loads((out / "frames" / "000005.json").read_text())
     assert frame["camera"]["baseline"] == pytest.approx(0.532, abs=0.002)
-    assert frame["ego"]["source"] == "poses"
+    assert frame["ego"]["source"] == "stereo"  # estimated from the images unless --ego says otherwise
+    res = twin("run", seq, "--out", tmp_path / "odo-poses", "--quiet", "--ego", "poses", "--stages", "lift")
+    assert res.returncode == 0, res.stderr
+    assert json.loads((tmp_path / "odo-poses" / "frames" / "000005.json").read_text())["ego"]["source"] == "poses"
+    assert_one_line_error(twin("run", seq, "--out", tmp_path / "odo-gps", "--quiet", "--ego", "gps"),
+                          "has poses ego motion, not gps")
 
 
 def test_calibrate_carnd_chessboards(tmp_path):

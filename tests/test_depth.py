@@ -149,7 +149,7 @@ def test_golden_box_depth_samples():
 
 def _args(path, **kw):
     base = dict(data_dir=str(path), boxes=None, save_boxes=None, classes="car,truck,bus,motorcycle,bicycle,person",
-                score=0.35, samples=256, keep=0.5, min_truth=20, max_truth_spread=0.0, set=[], limit=None)
+                score=0.35, samples=256, keep=0.5, min_truth=20, max_truth_spread=0.0, set=[], limit=None, ground="measured")
     return argparse.Namespace(**(base | kw))
 
 

@@ -1,13 +1,15 @@
 import argparse
 import math
 
+import cv2
 import numpy as np
 import pytest
 
-from twin.geometry import Camera
-from twin.stages.ego import (camera_to_ego, feature_cell, fit_rigid_2d, ground_odometry, grid_corners,
-                             stereo_odometry)
-from twin.flowfield import EgoMotion, static_flow
+from twin.geometry import Camera, Intrinsics
+from twin.stages.ego import (Ego, EgoConfig, SpeedFilter, camera_to_ego, decompose_road, feature_cell, grid_corners,
+                             homographies_dlt, plane_homography, road_down, road_mask, road_motion, stereo_odometry)
+from twin.flowfield import EgoMotion
+from twin.products import GroundPlane
 
 from .conftest import data_path
 
@@ -27,32 +29,94 @@ def test_feature_cell_keeps_the_feature_count_across_image_sizes():
     assert feature_cell(24, 200) == 8  # a floor: cells of a few pixels hold no corner worth matching
 
 
-def test_fit_rigid_2d():
+def _road_pair(cam, speed, yaw_rate, dt=0.1, seed=0):
+    """A textured road seen by ``cam`` before and after a drive: the previous image is the
+    current one warped by the road's homography (what a flat road under the motion gives)."""
+    k = cam.intrinsics
+    rng = np.random.default_rng(seed)
+    noise = cv2.resize(rng.integers(0, 255, (k.height // 4, k.width // 4)).astype(np.uint8), (k.width, k.height))
+    cur = cv2.GaussianBlur(noise, (0, 0), 1.5)
+    motion = EgoMotion.from_ego(cam, dt, speed, yaw_rate)
+    H = plane_homography(k.K, motion, road_down(cam), cam.height)  # x_prev ~ H x_cur
+    prev = cv2.warpPerspective(cur, np.linalg.inv(H), (k.width, k.height), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+    return prev, cur, motion
+
+
+def test_road_motion_gives_the_drive_back_metric_from_the_camera_height():
+    """Monocular: the road's homography between two frames, decomposed with the camera
+    height, is the drive, at highway speed (1.5 m a frame) and from a cold start."""
+    k = Intrinsics(720.0, 720.0, 620.0, 185.0, 1240, 376)
+    cam = Camera.mounted(k, 1.65, pitch=0.02)
+    prev, cur, _ = _road_pair(cam, 15.0, 0.1)
+    cfg = EgoConfig()
+    rm = road_motion(prev, cur, cam, road_mask(cam, 30, 4), road_mask(cam, 90, 4), None, cfg,
+                     np.random.default_rng(0))
+    assert rm is not None
+    speed, yaw_rate = camera_to_ego(cam, rm.motion, 0.1)
+    assert speed == pytest.approx(15.0, abs=0.2)
+    assert yaw_rate == pytest.approx(0.1, abs=0.01)
+    assert float(rm.normal @ road_down(cam)) > math.cos(0.005)  # the road's tilt measured too
+    spread = np.std([camera_to_ego(cam, m, 0.1)[0] for m in rm.samples])
+    assert 0 < spread < 0.2
+
+
+def test_decompose_road_picks_the_road_side_solution():
+    k = Intrinsics(700.0, 700.0, 600.0, 180.0, 1200, 370)
+    cam = Camera.mounted(k, 1.5, pitch=0.03, roll=0.01)
+    m = EgoMotion.from_ego(cam, 0.1, 12.0, -0.2)
+    H = plane_homography(k.K, m, road_down(cam), cam.height)
+    got, normal = decompose_road(H, k.K, road_down(cam), cam.height)
+    np.testing.assert_allclose(got.t, m.t, atol=1e-6)
+    np.testing.assert_allclose(normal, road_down(cam), atol=1e-6)
+
+
+def test_batched_dlt_homographies():
     rng = np.random.default_rng(0)
-    a = rng.uniform(-10, 10, (30, 2))
-    th = 0.1
-    R = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
-    b = a @ R.T + [1.0, -0.5]
-    R2, t2 = fit_rigid_2d(a, b)
-    np.testing.assert_allclose(R2, R, atol=1e-9)
-    np.testing.assert_allclose(t2, [1.0, -0.5], atol=1e-9)
+    a = rng.uniform(0, 1000, (60, 2))
+    H = np.array([[1.01, 0.02, 3.0], [0.001, 0.99, -2.0], [1e-5, 2e-5, 1.0]])
+    q = np.column_stack((a, np.ones(60))) @ H.T
+    b = q[:, :2] / q[:, 2:]
+    got = homographies_dlt(a, b, np.array([np.arange(30), np.arange(30, 60)]))
+    np.testing.assert_allclose(got, [H, H], atol=1e-8)
 
 
-def test_ground_odometry_from_road_flow(asym_intrinsics):
-    """Monocular: road pixels and their flow under a known ego motion give it back, metric
-    from the camera height."""
-    cam = Camera.mounted(asym_intrinsics, 1.6, pitch=0.03)
-    m = EgoMotion.from_ego(cam, 0.1, 9.0, 0.15)
-    rng = np.random.default_rng(1)
-    g = np.column_stack((rng.uniform(4, 20, 300), rng.uniform(-6, 6, 300), np.zeros(300)))
-    uv, _ = cam.project_ego(g)
-    z = cam.ego_to_cam(g)[:, 2]
-    prev = uv - static_flow(cam, m, uv, z) + rng.normal(0, 0.2, uv.shape)
-    prev[:30] += 15.0  # outliers: a car
-    est = ground_odometry(uv, prev, cam, 0.1)
-    assert est.speed == pytest.approx(9.0, abs=0.15)
-    assert est.yaw_rate == pytest.approx(0.15, abs=0.02)
-    assert est.source == "flow"
+def test_speed_filter_smooths_refuses_an_outlier_and_restarts_after_several():
+    f = SpeedFilter(np.array([10.0, 0.0]), np.array([0.04, 1e-5]))
+    for z in (10.2, 9.8, 10.1):
+        f.predict(0.1, 3.0, 0.3)
+        assert f.update(np.array([z, 0.0]), np.array([0.04, 1e-5]))
+    assert f.x[0] == pytest.approx(10.0, abs=0.2) and f.var[0] < 0.04
+    f.predict(0.1, 3.0, 0.3)
+    assert not f.update(np.array([25.0, 0.0]), np.array([0.04, 1e-5]))  # a frame whose road was a car
+    for _ in range(2):
+        f.predict(0.1, 3.0, 0.3)
+        f.update(np.array([25.0, 0.0]), np.array([0.04, 1e-5]))
+    assert f.x[0] == pytest.approx(25.0)  # three in a row: the drive did change
+
+
+def test_ground_plane_from_a_normal_is_the_camera_mounted_on_it():
+    k = Intrinsics(700.0, 700.0, 600.0, 180.0, 1200, 370)
+    tilted = Camera.mounted(k, 1.6, pitch=0.035, roll=-0.012)
+    plane = GroundPlane.from_normal(Camera.mounted(k, 1.6), road_down(tilted), "mono")
+    got = plane.camera(Camera.mounted(k, 1.6))
+    assert got.pitch == pytest.approx(0.035, abs=1e-9) and got.roll == pytest.approx(-0.012, abs=1e-9)
+    assert plane.as_scene() == {"pitch": 0.035, "roll": -0.012, "height": 1.6, "source": "mono"}
+
+
+def test_ego_stage_never_reads_a_still_car_as_reversing():
+    """Standing still, the road does not move: the stage writes 0 m/s, never a negative
+    speed from noise, with its uncertainty."""
+    from twin.calib import Calibration
+    from twin.stage import Context, FrameInput
+
+    cam = Camera.mounted(Intrinsics(720.0, 720.0, 620.0, 185.0, 1240, 376), 1.65)
+    prev, cur, _ = _road_pair(cam, 0.0, 0.0)
+    cal = Calibration(cam)
+    frames = [FrameInput(i, 0.1 * i, cal, load_image=lambda img=img: cv2.cvtColor(img, cv2.COLOR_GRAY2BGR))
+              for i, img in enumerate((prev, cur))]
+    out = Ego(EgoConfig(method="mono")).process(Context(frames[1], frames[0], {"objects": []}, {}))
+    assert out["ego"]["speed"] == pytest.approx(0.0, abs=0.05) and out["ego"]["speed"] >= 0
+    assert out["ego"]["source"] == "mono" and out["ego"]["speed_sigma"] > 0
 
 
 def test_grid_corners_spread_over_the_image():
@@ -85,6 +149,19 @@ def test_kitti_odometry_ego_speed_target():
     seq = data_path("kitti-odometry", "sequences", "02")
     m = ego.run(argparse.Namespace(data_dir=str(seq), synth_seed=None, method="auto", quiet=True,
                                           frames=0, preset="small"))
+    assert m["frames"] >= 8
+    assert m["ego_speed_err_median"] <= 0.5
+    assert m["yaw_rate_err_median"] <= 0.01
+
+
+def test_kitti_odometry_mono_ego_target():
+    """The issue's target for one camera: left images only, median speed error <= 0.5 m/s
+    and yaw rate error <= 0.01 rad/s at about 15 m/s and 10 Hz."""
+    from twin.eval import ego
+
+    seq = data_path("kitti-odometry", "sequences", "02")
+    m = ego.run(argparse.Namespace(data_dir=str(seq), synth_seed=None, method="mono", quiet=True,
+                                   frames=0, preset="small"))
     assert m["frames"] >= 8
     assert m["ego_speed_err_median"] <= 0.5
     assert m["yaw_rate_err_median"] <= 0.01

@@ -85,6 +85,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.limit is not None and args.limit < 1:
         raise InputError(f"--limit must be at least 1, got {args.limit}")
     source = open_source(args.source, args.calib, args.kind, fps=args.fps)
+    source.choose_ego(args.ego)
     stages = build_stages(args.stages, args.set)
     summary = Runner(source, args.out, stages, debug=args.debug, force=args.force).run(
         progress=not args.quiet, limit=args.limit)
@@ -122,8 +123,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
     out = Path(args.out)
     data = synthesize(out / "synth", frames=args.frames, seed=args.seed, preset=args.preset,
                       progress=not args.quiet)
-    summary = Runner(open_source(data), out / "run", build_stages(None, []), force=True).run(
-        progress=not args.quiet)
+    source = open_source(data)
+    source.choose_ego("images")  # as a run of real footage would: the twin's own ego motion
+    summary = Runner(source, out / "run", build_stages(None, []), force=True).run(progress=not args.quiet)
     _print_summary(summary)
     errors, count = validate_run(summary.out)
     if errors:
@@ -222,6 +224,10 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument("--limit", type=int, help="process only the first N frames")
     r.add_argument("--fps", type=float, help="frame rate of the source, for image folders without frame times "
                                              "(overrides any timing the source has)")
+    r.add_argument("--ego", choices=("images", "gps", "poses", "synthetic"), default="images",
+                   help="where the ego motion comes from: estimated from the images by the ego stage (default; "
+                        "stereo odometry with a right camera, else the road's motion), or the source's own GPS "
+                        "(KITTI raw/tracking oxts), poses (KITTI odometry) or synthetic truth")
     r.add_argument("--force", action="store_true", help="replace a run made with another configuration")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=cmd_run)

@@ -152,6 +152,12 @@ class Camera:
         axis = self.R[:, 2]
         return float(np.arcsin(np.clip(-axis[2], -1.0, 1.0)))
 
+    @property
+    def roll(self) -> float:
+        """Right-handed turn about the forward axis (rad; :func:`mounting_rotation`)."""
+        M = self.R @ R_EGO_CAM_LEVEL.T
+        return float(np.arctan2(M[2, 1], M[2, 2]))
+
     def cam_to_ego(self, p_cam: np.ndarray) -> np.ndarray:
         return _points(p_cam, 3) @ self.R.T + self.t
 

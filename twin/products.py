@@ -14,6 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .geometry import Camera, Intrinsics, transform
+
 #: name -> what it is (the type and its convention)
 PRODUCTS: dict[str, str] = {
     "flow": "twin.flowfield.FlowResult: dense flow from the previous to this frame, its ego flow and "
@@ -22,6 +24,8 @@ PRODUCTS: dict[str, str] = {
     "lifted": "twin.objects.Objects: each object's ground-plane lifting before any refinement, by key: "
               "center, size, confidence (ego frame, m) and near_depth, near_sigma (camera depth of the near "
               "face and its error, m) (stage lift)",
+    "ground": "twin.products.GroundPlane: the road plane under the ego this frame (pitch, roll of the camera "
+              "to it, camera height), smoothed over time; lifting puts objects on it (stage ego)",
     "shape_yaw": "dict[int, float]: heading (rad, ego frame) of vehicles from the rectangle fitted to their "
                  "stereo points seen from above, by object key (stage stereo)",
 }
@@ -45,3 +49,47 @@ class StereoResult:
     box_samples: int  # pixels sampled in a box for its depth statistic
     depth_gate: float  # a box's depth is looked for within this many sigmas of its monocular range ...
     depth_gate_floor: float  # ... and at least this fraction of it
+
+
+@dataclass(frozen=True)
+class GroundPlane:
+    """The road plane under the ego, measured this frame: the camera's mounting relative
+    to it, which replaces the calibrated one where objects are put on the road.
+
+    Convention: ``T_ego_cam`` as :class:`twin.geometry.Camera`'s, with the ego frame's z
+    axis the plane's up; in the scene, its ``pitch`` and ``roll`` (rad, as
+    :func:`twin.geometry.mounting_rotation`) and ``height`` of the optical centre above the road, m;
+    ``source`` says what measured it ("mono": the road's homography between frames,
+    whose scale is the calibrated height; "stereo")."""
+
+    T_ego_cam: np.ndarray
+    source: str
+
+    @classmethod
+    def from_normal(cls, calibrated: Camera, normal: np.ndarray, source: str,
+                    height: float | None = None) -> "GroundPlane":
+        """The plane of unit ``normal`` (camera frame, pointing down to the road) at
+        ``height`` (default the calibrated one) below the camera: the calibrated ego frame
+        turned by the least rotation that makes its z axis the plane's up."""
+        up = calibrated.R @ -np.asarray(normal, np.float64)  # in the calibrated ego frame
+        up /= np.linalg.norm(up)
+        axis = np.cross(up, [0.0, 0.0, 1.0])
+        s, c = float(np.linalg.norm(axis)), float(up[2])
+        if s < 1e-12:
+            Q = np.eye(3)
+        else:
+            k = axis / s
+            Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+            Q = np.eye(3) + s * Kx + (1 - c) * Kx @ Kx  # Rodrigues: turns up onto z
+        t = calibrated.t.copy()
+        t[2] = calibrated.height if height is None else height
+        return cls(transform(Q @ calibrated.R, t), source)
+
+    def camera(self, calibrated: Camera) -> Camera:
+        """The calibrated camera mounted on this plane."""
+        return Camera(calibrated.intrinsics, self.T_ego_cam)
+
+    def as_scene(self) -> dict:
+        cam = Camera(Intrinsics(1.0, 1.0, 0.0, 0.0, 1, 1), self.T_ego_cam)
+        return {"pitch": round(cam.pitch, 5), "roll": round(cam.roll, 5), "height": round(cam.height, 4),
+                "source": self.source}

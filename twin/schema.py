@@ -17,7 +17,7 @@ from typing import Annotated, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
-SCHEMA_VERSION = "1.0"
+SCHEMA_VERSION = "1.1"
 SCHEMA_FILE = Path(__file__).with_name("scene.schema.json")
 
 Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
@@ -69,7 +69,19 @@ class CameraInfo(Model):
 class EgoState(Model):
     speed: float | None = Field(None, description="forward speed, m/s")
     yaw_rate: float | None = Field(None, description="yaw rate about ego z, rad/s, positive turning left")
-    source: Literal["gps", "poses", "stereo", "flow", "synthetic", "unknown"] = "unknown"
+    speed_sigma: float | None = Field(None, ge=0, description="1-sigma of speed, m/s (estimated ego motion)")
+    yaw_rate_sigma: float | None = Field(None, ge=0, description="1-sigma of yaw_rate, rad/s")
+    source: Literal["gps", "poses", "stereo", "mono", "synthetic", "unknown"] = Field(
+        "unknown", description="gps / poses: the source's own; stereo / mono: estimated from the images")
+
+
+class GroundInfo(Model):
+    """The road plane under the ego this frame, as the camera's mounting on it."""
+
+    pitch: float = Field(description="downward tilt of the optical axis to the road, rad")
+    roll: float = Field(description="turn about the forward axis, rad")
+    height: float = Field(gt=0, description="optical centre above the road, m")
+    source: Literal["mono", "stereo", "calibration"] = Field(description="what measured it")
 
 
 class Box2D(Model):
@@ -153,6 +165,7 @@ class Frame(Model):
     image: RunPath | None = Field(None, description="path of the camera image, relative to the run folder or absolute")
     camera: CameraInfo
     ego: EgoState = Field(default_factory=EgoState)
+    ground: GroundInfo | None = Field(None, description="the measured road plane (absent: the calibrated one)")
     lanes: list[Lane] = Field(default_factory=list)
     objects: list[Object] = Field(default_factory=list)
     traffic_lights: list[TrafficLight] = Field(default_factory=list)

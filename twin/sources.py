@@ -86,6 +86,9 @@ class Source:
     # where the frame times come from: a layout's file, the container, --fps, or "assumed"
     # (no timing information anywhere: ``fps`` is a guess, and the run says so)
     timing: str = "assumed"
+    # the run's ego motion: None (the source's where it has one: evaluations), "images"
+    # (estimated by the ego stage, the source's withheld) or the source's own, by name
+    ego_from: str | None = None
 
     def __post_init__(self) -> None:
         ts = self.timestamps
@@ -125,7 +128,25 @@ class Source:
     def describe(self) -> dict:
         return {"path": str(self.path), "kind": self.kind, "frames": len(self),
                 "stereo": self.right is not None, "timing": self.timing} | \
-            ({} if self.timestamps else {"fps": self.fps})
+            ({} if self.timestamps else {"fps": self.fps}) | ({"ego": self.ego_from} if self.ego_from else {})
+
+    @property
+    def ego_kind(self) -> str | None:
+        """What the source's own ego motion is ("gps", "poses", "synthetic"), None without."""
+        return next((e.get("source") for e in self.ego or [] if e and e.get("speed") is not None), None)
+
+    def choose_ego(self, choice: str) -> None:
+        """Where the run's ego motion comes from: ``"images"`` (the ego stage estimates it;
+        the source's own is withheld) or the source's own by name (``"gps"``, ``"poses"``,
+        ``"synthetic"``: an error where the source has another or none)."""
+        have = self.ego_kind
+        if choice != "images" and have != choice:
+            raise InputError(f"--ego {choice}: {self.path} has "
+                             + ("no ego motion of its own" if have is None else f"{have} ego motion, not {choice}")
+                             + "; use --ego images to estimate it from the images")
+        if choice == "images":
+            self.ego = None
+        self.ego_from = choice
 
     def with_fps(self, fps: float) -> None:
         """Frames ``1 / fps`` apart, whatever the source said (``--fps``)."""

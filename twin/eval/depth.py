@@ -72,6 +72,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "e.g. 0.15 (default: 0, every box counts)")
     p.add_argument("--set", action="append", default=[], metavar="OPTION=VALUE", help="stereo stage option")
     p.add_argument("--limit", type=int, help="evaluate only the first N images")
+    p.add_argument("--ground", choices=("measured", "calibrated"), default="measured",
+                   help="KITTI raw: the road plane objects are put on: measured per frame by the ego stage "
+                        "from the frame before (the road's homography), or the calibrated one (default: %(default)s)")
 
 
 # -- box sources -------------------------------------------------------------------------
@@ -334,6 +337,7 @@ def evaluate_kitti_raw(root: Path, args: argparse.Namespace, boxes_for: BoxSourc
     records: list[dict] = []
     cut = occluded = spread_skips = 0
     camera = None
+    planes = measured_ground(root, {p.stem for p, _ in frames}, boxes_for) if args.ground == "measured" else {}
     for img_path, scan_path in frames:
         image = _read(img_path)
         h, w = image.shape[:2]
@@ -352,7 +356,8 @@ def evaluate_kitti_raw(root: Path, args: argparse.Namespace, boxes_for: BoxSourc
             continue
         arr = np.array([b.box for b in bxs])
         # the lifting stage's near-face depth: ground plane and class height, fused
-        lifted = lift_ground(camera, arr, size_priors([b.cls for b in bxs]),
+        plane = planes.get(img_path.stem)
+        lifted = lift_ground(plane.camera(camera) if plane else camera, arr, size_priors([b.cls for b in bxs]),
                              arr[:, 3] >= h - 2, height_sigma=height_sigmas([b.cls for b in bxs]))
         z = lifted["near_depth"]
         ok = np.isfinite(z) & (z > 0)
@@ -372,9 +377,36 @@ def evaluate_kitti_raw(root: Path, args: argparse.Namespace, boxes_for: BoxSourc
                 continue
             records.append({"image": img_path.stem, "cls": b.cls, "box": b.box, "truth": t, "spread": spread,
                             "ground": float(zi) if oki else float("nan")})
-    out = {"layout": "kitti-raw", "frames": len(frames)} | summarise(records, {"ground": "box_depth"})
+    out = {"layout": "kitti-raw", "frames": len(frames), "ground": args.ground,
+           "measured_ground_frames": len(planes)} | summarise(records, {"ground": "box_depth"})
     out |= {"skipped_bottom_cut": cut, "skipped_occluded": occluded, "skipped_spread": spread_skips}
     return out
+
+
+def measured_ground(root: Path, stems: set[str], boxes_for: BoxSource) -> dict:
+    """The road plane under the ego at each frame named in ``stems``, as the ego stage
+    measures it (mono: the road's homography from the frame before, smoothed over the
+    drive; the objects' boxes left out): frame stem -> :class:`twin.products.GroundPlane`;
+    a frame without a measure (the first, or one after a gap) is absent."""
+    from twin.sources import open_source
+    from twin.stage import Context
+    from twin.stages.ego import Ego, EgoConfig
+
+    source = open_source(root)
+    source.choose_ego("images")
+    ego = Ego(EgoConfig(method="mono"))
+    planes, prev = {}, None
+    last = max((i for i, p in enumerate(source.left) if p.stem in stems), default=-1)
+    for i in range(last + 1):
+        f = source.frame(i)
+        objects = [{"box": dict(zip(("x1", "y1", "x2", "y2"), map(float, b.box)))}
+                   for b in boxes_for(source.left[i].stem, f.image)]
+        ctx = Context(f, prev, {"objects": objects}, {}, stage="ego")
+        ego.process(ctx)
+        if "ground" in ctx.provided and source.left[i].stem in stems:
+            planes[source.left[i].stem] = ctx.provided["ground"]
+        prev = f
+    return planes
 
 
 def _classes(args: argparse.Namespace) -> set[str]:

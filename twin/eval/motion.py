@@ -25,7 +25,7 @@ ego speed and yaw rate).
 **ego**: a KITTI odometry sequence (``image_2/``, ``image_3/``, ``calib.txt``,
 ``times.txt``, ``../../poses/NN.txt``), or a folder of them, or ``--synth-seed S``. The
 source's ego motion is withheld, the ego stage estimates it from the images (stereo
-visual odometry, or ``--method flow`` for the monocular road-flow estimate), and the
+visual odometry, or ``--method mono`` for the left images only), and the
 estimate is compared per frame with the poses': ``ego_speed_err_median`` (m/s),
 ``yaw_rate_err_median`` (rad/s).
 
@@ -280,8 +280,10 @@ def add_ego_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--synth-seed", type=int, help="evaluate on a synthetic stereo sequence of this seed instead")
     p.add_argument("--frames", type=int, default=40, help="synthetic frames (default: %(default)s)")
     p.add_argument("--preset", choices=("small", "kitti"), default="small", help="synthetic image size (default: %(default)s)")
-    p.add_argument("--method", choices=("auto", "stereo", "flow"), default="auto",
-                   help="ego stage method (default: %(default)s: stereo where there is a right image)")
+    p.add_argument("--method", choices=("auto", "stereo", "mono"), default="auto",
+                   help="ego stage method: stereo odometry, or mono (the left images only: the road's homography "
+                        "between frames, metric from the calibrated camera height); default: %(default)s, stereo "
+                        "where there is a right image")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -307,13 +309,9 @@ def run_ego(args: argparse.Namespace) -> dict:
     from twin.errors import InputError
     from twin.sources import open_source
     from twin.stages.ego import Ego, EgoConfig
-    from twin.stages.flow import Flow
 
     def stages():
-        s = [Ego(EgoConfig(method=args.method))]
-        if args.method == "flow":
-            s.append(Flow())
-        return s
+        return [Ego(EgoConfig(method=args.method))]
 
     sp: list[float] = []
     yr: list[float] = []
