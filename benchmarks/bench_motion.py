@@ -96,7 +96,8 @@ def main() -> None:
                 for x in m:
                     for x1, y1, x2, y2 in np.round(boxes).astype(int):
                         x[max(y1, 0):y2 + 1, max(x1, 0):x2 + 1] = 0
-                rm = road_motion(fr.prev_grey, fr.grey, cam, m[0], m[1], prior, ecfg, np.random.default_rng(i))
+                rm = road_motion(fr.prev_grey, fr.grey, cam, m[0], m[1], [] if prior is None else [prior], ecfg,
+                                 np.random.default_rng(i))
                 prior = rm.H if rm is not None else None
                 speed, yaw_rate = camera_to_ego(cam, rm.motion, dt) if rm is not None else (0.0, 0.0)
             t2 = time.perf_counter()

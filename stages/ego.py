@@ -61,7 +61,7 @@ class EgoConfig(StageConfig):
     still: float = option(0.05, 0)  # m between frames: below it the road's tilt is not measured
     plane_travel: float = option(0.5, 0)  # m between frames: a shorter drive does not measure the road's tilt
     ground_smoothing: float = option(0.2, gt=0, hi=1)  # weight of a frame's road normal in the smoothed one
-    accel: float = option(3.0, gt=0)  # m/s²: how fast the speed may change (filter)
+    accel: float = option(6.0, gt=0)  # m/s²: how fast the speed may change (filter; hard braking is 8)
     yaw_accel: float = option(0.3, gt=0)  # rad/s²: how fast the yaw rate may change (filter)
     max_sigma: float = option(1.0, gt=0)  # m/s: a speed less certain than this is not written
 
@@ -472,13 +472,14 @@ class Ego(Stage):
         self.load_state(None)
 
     def state_dict(self) -> dict:
-        return {"filter": self.filter, "prior": self.prior, "normal": self.normal}
+        return {"filter": self.filter, "prior": self.prior, "normal": self.normal, "normal_at": self.normal_at}
 
     def load_state(self, state: dict | None) -> None:
         state = state or {}
         self.filter: SpeedFilter | None = state.get("filter")
         self.prior: np.ndarray | None = state.get("prior")  # last road homography
         self.normal: np.ndarray | None = state.get("normal")  # smoothed road normal, camera frame
+        self.normal_at: int | None = state.get("normal_at")  # the frame that last measured it
 
     def _road_masks(self, camera: Camera, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The road region and, for the previous frame, where it may have come from (3x as
@@ -531,7 +532,7 @@ class Ego(Stage):
         if rm.normal is not None and np.linalg.norm(rm.motion.t) >= c.plane_travel:
             w = c.ground_smoothing
             n = rm.normal if self.normal is None else (1 - w) * self.normal + w * rm.normal
-            self.normal = n / np.linalg.norm(n)
+            self.normal, self.normal_at = n / np.linalg.norm(n), f.index
         speed, yaw_rate = camera_to_ego(cam, rm.motion, dt)
         samples = np.array([camera_to_ego(cam, m, dt) for m in rm.samples]).reshape(-1, 2)
         # half-sample spread / √2 is the full sample's; floors for the model's own error
@@ -552,7 +553,7 @@ class Ego(Stage):
         got = self.measure(ctx, dt)
         out: dict = {}
         if self.normal is not None:
-            plane = GroundPlane.from_normal(f.calib.camera, self.normal, "mono")
+            plane = GroundPlane.from_normal(f.calib.camera, self.normal, "mono", updated=self.normal_at == f.index)
             ctx.provide("ground", plane)
             out["ground"] = plane.as_scene()
         if got is None:

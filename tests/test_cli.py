@@ -77,3 +77,19 @@ def test_calibrate_carnd_chessboards(tmp_path):
     rms = float(res.stdout.split("RMS reprojection error")[1].split()[0])
     assert rms < 1.5
     assert "fx=" in res.stdout and (tmp_path / "c.yaml").is_file()
+
+
+def test_calibrate_measures_the_mounting_on_road_frames(tmp_path):
+    """``--road``: the camera's pitch to the road from a drive's frames (the road plane's
+    homography between frames). The CarND highway video's horizon lies about 35 px below
+    the principal point at fy 1154, a camera tilted up by about 0.03 rad."""
+    from twin.calib import load
+
+    res = twin("calibrate", data_path("carnd", "camera_cal"), "--board", "9x6", "--out", tmp_path / "c.yaml",
+               "--road", data_path("carnd", "videos", "test_video.mp4"), "--height", "1.2")
+    assert res.returncode == 0, res.stderr
+    cam = load(tmp_path / "c.yaml", 1280, 720).camera
+    assert -0.045 < cam.pitch < -0.015 and abs(cam.roll) < 0.01 and cam.height == pytest.approx(1.2)
+    assert "median of" in res.stdout
+    assert_one_line_error(twin("calibrate", data_path("carnd", "camera_cal"), "--out", tmp_path / "d.yaml",
+                               "--road", data_path("carnd", "videos"), "--pitch", "0.1"), "not both")

@@ -49,7 +49,7 @@ def test_road_motion_gives_the_drive_back_metric_from_the_camera_height():
     cam = Camera.mounted(k, 1.65, pitch=0.02)
     prev, cur, _ = _road_pair(cam, 15.0, 0.1)
     cfg = EgoConfig()
-    rm = road_motion(prev, cur, cam, road_mask(cam, 30, 4), road_mask(cam, 90, 4), None, cfg,
+    rm = road_motion(prev, cur, cam, road_mask(cam, 30, 4), road_mask(cam, 90, 4), [], cfg,
                      np.random.default_rng(0))
     assert rm is not None
     speed, yaw_rate = camera_to_ego(cam, rm.motion, 0.1)
@@ -141,26 +141,15 @@ def test_stereo_odometry_on_a_synthetic_pair():
     assert est.yaw_rate == pytest.approx(truth.ego.yaw_rate, abs=0.03)
 
 
-def test_kitti_odometry_ego_speed_target():
-    """The issue's target: median ego speed error <= 0.5 m/s on KITTI odometry (about
-    15 m/s), the ego motion estimated from the stereo pairs with the poses withheld."""
+@pytest.mark.parametrize("method", ["auto", "mono"])
+def test_kitti_odometry_ego_targets(method):
+    """The issue's targets at about 15 m/s and 10 Hz, the poses withheld: median speed
+    error <= 0.5 m/s and yaw rate error <= 0.01 rad/s, from the stereo pairs (auto) and
+    from the left images alone (mono)."""
     from twin.eval import ego
 
     seq = data_path("kitti-odometry", "sequences", "02")
-    m = ego.run(argparse.Namespace(data_dir=str(seq), synth_seed=None, method="auto", quiet=True,
-                                          frames=0, preset="small"))
-    assert m["frames"] >= 8
-    assert m["ego_speed_err_median"] <= 0.5
-    assert m["yaw_rate_err_median"] <= 0.01
-
-
-def test_kitti_odometry_mono_ego_target():
-    """The issue's target for one camera: left images only, median speed error <= 0.5 m/s
-    and yaw rate error <= 0.01 rad/s at about 15 m/s and 10 Hz."""
-    from twin.eval import ego
-
-    seq = data_path("kitti-odometry", "sequences", "02")
-    m = ego.run(argparse.Namespace(data_dir=str(seq), synth_seed=None, method="mono", quiet=True,
+    m = ego.run(argparse.Namespace(data_dir=str(seq), synth_seed=None, method=method, quiet=True,
                                    frames=0, preset="small"))
     assert m["frames"] >= 8
     assert m["ego_speed_err_median"] <= 0.5

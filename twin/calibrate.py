@@ -50,8 +50,40 @@ def find_corners(gray: np.ndarray, board: tuple[int, int]) -> np.ndarray | None:
     return cv2.cornerSubPix(gray, corners, (11, 11), (-1, -1), criteria)
 
 
+def road_mounting(road: Path, calib_file: Path, progress: bool = True) -> tuple[float, float, int, float]:
+    """The camera's pitch and roll to the road, from a drive's frames in ``road`` (a video
+    or image folder of the calibrated camera): the ego stage's road plane (the road's
+    homography between frames, mono) per frame, the median over the frames that measured
+    it. Returns pitch, roll (rad, as :func:`twin.geometry.mounting_rotation`), the frames
+    used and the pitch's median absolute deviation."""
+    from twin.sources import open_source
+    from twin.stage import Context
+    from twin.stages.ego import Ego, EgoConfig
+
+    source = open_source(road, calib_file)
+    source.choose_ego("images")
+    ego = Ego(EgoConfig(method="mono", ground_smoothing=1.0))  # each frame's own plane: the median smooths
+    angles, prev = [], None
+    for i in tqdm(range(len(source)), unit="frame", disable=None if progress else True, desc="road"):
+        f = source.frame(i)
+        ctx = Context(f, prev, {"objects": []}, {}, stage="ego")
+        ego.process(ctx)
+        plane = ctx.provided.get("ground")
+        if plane is not None and plane.updated:
+            cam = plane.camera(f.calib.camera)
+            angles.append((cam.pitch, cam.roll))
+        prev = f
+    if len(angles) < 5:
+        raise InputError(f"{road}: the road plane was measured on {len(angles)} of {len(source)} frames; --road needs "
+                         "at least 5 (consecutive frames of a drive, the road ahead in view, the car moving)")
+    a = np.array(angles)
+    pitch, roll = np.median(a, axis=0)
+    return float(pitch), float(roll), len(a), float(np.median(np.abs(a[:, 0] - pitch)))
+
+
 def calibrate_chessboard(items: list[str], board_text: str, square: float, out: Path,
-                         height: float = 1.5, pitch: float = 0.0, progress: bool = True) -> Calibration:
+                         height: float = 1.5, pitch: float = 0.0, progress: bool = True,
+                         road: Path | None = None) -> Calibration:
     board = parse_board(board_text)
     if square <= 0:
         raise InputError(f"--square must be positive, got {square}")
@@ -87,7 +119,20 @@ def calibrate_chessboard(items: list[str], board_text: str, square: float, out: 
         print(f"skipped {len(skipped)} image(s) not {size[0]}x{size[1]}: {', '.join(skipped)}")
     print(f"board found in {len(used)}/{len(files)} images; RMS reprojection error {rms:.3f} px")
     print(f"fx={intr.fx:.2f} fy={intr.fy:.2f} cx={intr.cx:.2f} cy={intr.cy:.2f} dist={np.round(dist.ravel(), 4).tolist()}")
+    if road is not None:
+        pitch, roll, n, mad = road_mounting(road, out, progress)
+        cal = Calibration(Camera.mounted(intr, height, pitch, roll))
+        calib_io.save(cal, out, {"calibration": {
+            "rms_px": round(float(rms), 4), "images_used": len(used), "images_total": len(files), "board": list(board),
+            "square_m": square, "mounting_note": f"height given on the command line; pitch and roll measured on "
+                                                 f"{n} road frames of {road} (pitch spread {mad:.4f} rad)"}})
+        print(f"road: pitch {pitch:.4f} rad, roll {roll:.4f} rad (median of {n} frames, pitch spread {mad:.4f} rad)")
     print(f"wrote {out}")
-    print(f"note: a chessboard measures the lens, not the mounting: camera height {height} m and pitch {pitch} rad "
-          "are what --height and --pitch said; measure them on the car, they set every range on the road")
+    if road is None:
+        print(f"note: a chessboard measures the lens, not the mounting: camera height {height} m and pitch {pitch} rad "
+              "are what --height and --pitch said (or pass --road DIR, frames of a drive, to measure pitch and roll); "
+              "measure the height on the car, it sets every range on the road")
+    else:
+        print(f"note: the camera height {height} m is what --height said (no camera measures it alone); measure it "
+              "on the car, it sets every range and speed")
     return cal

@@ -153,8 +153,10 @@ def cmd_validate(args: argparse.Namespace) -> int:
 def cmd_calibrate(args: argparse.Namespace) -> int:
     from .calibrate import calibrate_chessboard
 
-    calibrate_chessboard(args.images, args.board, args.square, Path(args.out),
-                         height=args.height, pitch=args.pitch)
+    if args.road is not None and args.pitch is not None:
+        raise InputError("give --pitch or --road, not both: --road measures the pitch")
+    calibrate_chessboard(args.images, args.board, args.square, Path(args.out), height=args.height,
+                         pitch=args.pitch or 0.0, road=Path(args.road) if args.road else None)
     return 0
 
 
@@ -247,7 +249,9 @@ def parser() -> argparse.ArgumentParser:
     c.add_argument("--square", type=float, default=0.025, help="square size in metres (default: %(default)s)")
     c.add_argument("--out", required=True, help="calibration file to write (.yaml or .json)")
     c.add_argument("--height", type=float, default=1.5, help="camera height above the road, m (default: %(default)s)")
-    c.add_argument("--pitch", type=float, default=0.0, help="downward camera pitch, rad (default: %(default)s)")
+    c.add_argument("--pitch", type=float, help="downward camera pitch, rad (default: 0, or measured with --road)")
+    c.add_argument("--road", metavar="DIR", help="frames of a drive with this camera (video or image folder): "
+                                                 "measure the camera's pitch and roll to the road from them")
     c.set_defaults(func=cmd_calibrate)
 
     v = sub.add_parser("validate", help="check every frame of a run folder against the scene schema")

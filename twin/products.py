@@ -64,10 +64,11 @@ class GroundPlane:
 
     T_ego_cam: np.ndarray
     source: str
+    updated: bool = True  # measured on this frame (else carried from an earlier one)
 
     @classmethod
     def from_normal(cls, calibrated: Camera, normal: np.ndarray, source: str,
-                    height: float | None = None) -> "GroundPlane":
+                    height: float | None = None, updated: bool = True) -> "GroundPlane":
         """The plane of unit ``normal`` (camera frame, pointing down to the road) at
         ``height`` (default the calibrated one) below the camera: the calibrated ego frame
         turned by the least rotation that makes its z axis the plane's up."""
@@ -83,7 +84,7 @@ class GroundPlane:
             Q = np.eye(3) + s * Kx + (1 - c) * Kx @ Kx  # Rodrigues: turns up onto z
         t = calibrated.t.copy()
         t[2] = calibrated.height if height is None else height
-        return cls(transform(Q @ calibrated.R, t), source)
+        return cls(transform(Q @ calibrated.R, t), source, updated)
 
     def camera(self, calibrated: Camera) -> Camera:
         """The calibrated camera mounted on this plane."""
