@@ -29,6 +29,25 @@ def test_video(tmp_path, calib_file):
     assert src.kind == "video" and len(src) == 6
     assert abs(int(src.frame(3).image.mean()) - 120) < 8
     assert abs(int(src.frame(1).image.mean()) - 40) < 8  # seeks back
+    assert src.timing == "container" and src.frame(3).timestamp == pytest.approx(0.3)  # the container's times
+
+
+def test_video_times_from_the_container_per_frame(tmp_path, calib_file, monkeypatch):
+    """Each frame's time is the container's (a variable rate shows); times that go
+    backwards are one clear error."""
+    import twin.sources as sources
+
+    path = tmp_path / "clip.avi"
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10, (64, 36))
+    for i in range(4):
+        w.write(np.full((36, 64, 3), i * 40, np.uint8))
+    w.release()
+    assert sources.frame_times(path) == pytest.approx([0.0, 0.1, 0.2, 0.3])
+    monkeypatch.setattr(sources, "frame_times", lambda p: [0.0, 0.1, 0.25, 0.3])
+    assert open_source(path, calib_file).frame(2).timestamp == pytest.approx(0.25)
+    monkeypatch.setattr(sources, "frame_times", lambda p: [0.0, 0.1, 0.05, 0.3])
+    with pytest.raises(InputError, match="do not increase at frame 2"):
+        open_source(path, calib_file)
 
 
 def test_stereo_folders(tmp_path, calib_file):

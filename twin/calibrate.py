@@ -13,6 +13,7 @@ from .calib import Calibration
 from .errors import InputError
 from .geometry import Camera, Intrinsics
 from .sources import IMAGE_EXTS, list_images
+from .stage import Stage
 
 
 def parse_board(text: str) -> tuple[int, int]:
@@ -50,19 +51,17 @@ def find_corners(gray: np.ndarray, board: tuple[int, int]) -> np.ndarray | None:
     return cv2.cornerSubPix(gray, corners, (11, 11), (-1, -1), criteria)
 
 
-def road_mounting(road: Path, calib_file: Path, progress: bool = True) -> tuple[float, float, int, float]:
+def road_mounting(road: Path, calib_file: Path, ego: Stage, progress: bool = True) -> tuple[float, float, int, float]:
     """The camera's pitch and roll to the road, from a drive's frames in ``road`` (a video
-    or image folder of the calibrated camera): the ego stage's road plane (the road's
-    homography between frames, mono) per frame, the median over the frames that measured
-    it. Returns pitch, roll (rad, as :func:`twin.geometry.mounting_rotation`), the frames
-    used and the pitch's median absolute deviation."""
+    or image folder of the calibrated camera): the ``ego`` stage's road plane per frame
+    (mono: the road's homography between frames, unsmoothed), the median over the frames
+    that measured it. Returns pitch, roll (rad, as :func:`twin.geometry.mounting_rotation`),
+    the frames used and the pitch's median absolute deviation."""
     from twin.sources import open_source
     from twin.stage import Context
-    from twin.stages.ego import Ego, EgoConfig
 
     source = open_source(road, calib_file)
     source.choose_ego("images")
-    ego = Ego(EgoConfig(method="mono", ground_smoothing=1.0))  # each frame's own plane: the median smooths
     angles, prev = [], None
     for i in tqdm(range(len(source)), unit="frame", disable=None if progress else True, desc="road"):
         f = source.frame(i)
@@ -83,7 +82,7 @@ def road_mounting(road: Path, calib_file: Path, progress: bool = True) -> tuple[
 
 def calibrate_chessboard(items: list[str], board_text: str, square: float, out: Path,
                          height: float = 1.5, pitch: float = 0.0, progress: bool = True,
-                         road: Path | None = None) -> Calibration:
+                         road: Path | None = None, road_stage: Stage | None = None) -> Calibration:
     board = parse_board(board_text)
     if square <= 0:
         raise InputError(f"--square must be positive, got {square}")
@@ -120,7 +119,7 @@ def calibrate_chessboard(items: list[str], board_text: str, square: float, out: 
     print(f"board found in {len(used)}/{len(files)} images; RMS reprojection error {rms:.3f} px")
     print(f"fx={intr.fx:.2f} fy={intr.fy:.2f} cx={intr.cx:.2f} cy={intr.cy:.2f} dist={np.round(dist.ravel(), 4).tolist()}")
     if road is not None:
-        pitch, roll, n, mad = road_mounting(road, out, progress)
+        pitch, roll, n, mad = road_mounting(road, out, road_stage, progress)
         cal = Calibration(Camera.mounted(intr, height, pitch, roll))
         calib_io.save(cal, out, {"calibration": {
             "rms_px": round(float(rms), 4), "images_used": len(used), "images_total": len(files), "board": list(board),

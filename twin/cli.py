@@ -86,6 +86,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise InputError(f"--limit must be at least 1, got {args.limit}")
     source = open_source(args.source, args.calib, args.kind, fps=args.fps)
     source.choose_ego(args.ego)
+    if args.stills:
+        if args.fps is not None:
+            raise InputError("--stills and --fps do not go together: unrelated pictures have no frame rate")
+        source.as_stills()
     stages = build_stages(args.stages, args.set)
     summary = Runner(source, args.out, stages, debug=args.debug, force=args.force).run(
         progress=not args.quiet, limit=args.limit)
@@ -155,8 +159,10 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
     if args.road is not None and args.pitch is not None:
         raise InputError("give --pitch or --road, not both: --road measures the pitch")
+    # the road plane comes from the ego stage (mono), each frame's own: the median smooths
+    ego = build_stages("ego", ["ego.method=mono", "ego.ground_smoothing=1"])[0] if args.road else None
     calibrate_chessboard(args.images, args.board, args.square, Path(args.out), height=args.height,
-                         pitch=args.pitch or 0.0, road=Path(args.road) if args.road else None)
+                         pitch=args.pitch or 0.0, road=Path(args.road) if args.road else None, road_stage=ego)
     return 0
 
 
@@ -226,6 +232,9 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument("--limit", type=int, help="process only the first N frames")
     r.add_argument("--fps", type=float, help="frame rate of the source, for image folders without frame times "
                                              "(overrides any timing the source has)")
+    r.add_argument("--stills", action="store_true",
+                   help="the frames are unrelated pictures, not a video: no tracks, speeds or motion across them "
+                        "(gaps in a folder's numbering and scene cuts in the images are found without it)")
     r.add_argument("--ego", choices=("images", "gps", "poses", "synthetic"), default="images",
                    help="where the ego motion comes from: estimated from the images by the ego stage (default; "
                         "stereo odometry with a right camera, else the road's motion), or the source's own GPS "

@@ -39,7 +39,7 @@ from . import __version__
 from .errors import InputError
 from .io import atomic_write_bytes, atomic_write_text, dumps, read_json_object, write_image, write_json
 from .schema import SCHEMA_VERSION, Frame
-from .sources import Source
+from .sources import Source, scene_cut
 from .state import decode, encode
 from .plan import merge_fragment, order_stages, providers, scene_document
 from .products import PRODUCTS
@@ -246,6 +246,14 @@ class Runner:
             raise InputError(f"{self._checkpoint(i)}: stage '{stage.name}' state does not fit ({e}); "
                              "delete the file to recompute") from None
 
+    def _follows(self, i: int, f: FrameInput) -> bool:
+        """Whether frame ``i`` continues frame ``i - 1``: not the first, not a cut the
+        source knows (a gap in the numbering, stills), not a scene cut in the images."""
+        if i == 0 or i in self.source.cuts:
+            return False
+        p = self._frame(i - 1)
+        return p.load_image is None or f.load_image is None or not scene_cut(p.image, f.image)
+
     def _ensure_state(self, stage: Stage, i: int) -> None:
         """Bring a stateful stage's memory to "after frame i-1"."""
         if self._state_at.get(stage.name) == i - 1:
@@ -360,8 +368,9 @@ class Runner:
             missing = sorted(run - advance)
             raise StageError(f"cannot resume: fragment of stage '{missing[0]}' for frame {i} is missing")
         again = self._recompute(i, run)
-        prev = self._frame(i - 1) if i > 0 and any(
-            s.needs_previous for s in self.stages if s.name in run | again) else None
+        active = [s for s in self.stages if s.name in run | again]
+        follows = any(s.needs_previous or s.stateful for s in active) and self._follows(i, f)
+        prev = self._frame(i - 1) if follows and any(s.needs_previous for s in active) else None
         image = f.image_path
         if write and image is None and f.load_image is not None:  # video: keep the frame for the viewers
             image = (Path("images") / f"{frame_name(i)}.jpg").as_posix()
@@ -373,6 +382,8 @@ class Runner:
             if stage.name in run or stage.name in again:
                 if stage.stateful and not (advance is not None and stage.name in advance):
                     self._ensure_state(stage, i)
+                if stage.stateful and not follows:
+                    stage.cut()
                 new, provided = self._run_stage(stage, f, prev, scene, products, sinks=stage.name in run and write)
                 products.update(provided)
                 if stage.stateful:

@@ -59,6 +59,39 @@ def image_size(path: Path) -> tuple[int, int]:
     return img.shape[1], img.shape[0]
 
 
+def numbering_cuts(files: list[Path]) -> frozenset[int]:
+    """Frames whose file number jumps from the one before by more than three times the
+    sequence's usual step (``0049.jpg`` then ``0100.jpg``: the frames between are missing,
+    the motion between the two is not one step's). Files not all numbered give none."""
+    nums = [re.search(r"(\d+)$", p.stem) for p in files]
+    if len(files) < 3 or not all(nums):
+        return frozenset()
+    steps = np.diff([int(m.group(1)) for m in nums])
+    if np.any(steps <= 0):
+        return frozenset()
+    usual = float(np.median(steps))
+    return frozenset(int(i) + 1 for i in np.flatnonzero(steps > 3 * usual))
+
+
+def scene_cut(a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether image ``b`` starts another scene than ``a`` (an edited video's cut): their
+    64x48 grey thumbnails barely correlate (normalised correlation < 0.3) and their
+    brightness histograms overlap little (< 0.85). Consecutive driving frames, even a
+    few metres apart, stay above 0.45 and 0.9 (KITTI, Tesla); unrelated KITTI pictures
+    have medians of 0.22 and 0.71. A blank frame is no cut."""
+    def thumb(img: np.ndarray) -> np.ndarray:
+        g = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+        return cv2.resize(g, (64, 48), interpolation=cv2.INTER_AREA)
+
+    ta, tb = thumb(a), thumb(b)
+    if min(ta.std(), tb.std()) < 4.0:
+        return False  # a blank frame (a dropout, a flash) shows no scene to compare
+    x, y = ta.astype(np.float32) - ta.mean(), tb.astype(np.float32) - tb.mean()
+    corr = float((x * y).sum()) / max(float(np.sqrt((x * x).sum() * (y * y).sum())), 1e-9)
+    ha, hb = (np.bincount(t.ravel() // 8, minlength=32) / t.size for t in (ta, tb))
+    return corr < 0.3 and float(np.minimum(ha, hb).sum()) < 0.85
+
+
 def list_images(folder: Path) -> list[Path]:
     if not folder.is_dir():
         raise InputError(f"not a folder: {folder}")
@@ -89,8 +122,14 @@ class Source:
     # the run's ego motion: None (the source's where it has one: evaluations), "images"
     # (estimated by the ego stage, the source's withheld) or the source's own, by name
     ego_from: str | None = None
+    # frames that do not follow the frame before (a gap in the numbering, unrelated stills):
+    # no stage sees a previous frame there and stateful stages start afresh
+    cuts: frozenset[int] | None = None
 
     def __post_init__(self) -> None:
+        if self.cuts is None:
+            self.cuts = frozenset(range(len(self.left))) if self.timing == "unrelated stills" else \
+                numbering_cuts(self.left)
         ts = self.timestamps
         if ts is not None:
             back = next((i for i in range(1, len(ts)) if not ts[i] > ts[i - 1]), None)
@@ -128,7 +167,12 @@ class Source:
     def describe(self) -> dict:
         return {"path": str(self.path), "kind": self.kind, "frames": len(self),
                 "stereo": self.right is not None, "timing": self.timing} | \
-            ({} if self.timestamps else {"fps": self.fps}) | ({"ego": self.ego_from} if self.ego_from else {})
+            ({} if self.timestamps else {"fps": self.fps}) | ({"ego": self.ego_from} if self.ego_from else {}) | \
+            ({"cuts": sorted(self.cuts)} if self.cuts else {})
+
+    def as_stills(self) -> None:
+        """Unrelated pictures, not a video (``--stills``): every frame stands alone."""
+        self.cuts, self.timing = frozenset(range(len(self))), "unrelated stills"
 
     @property
     def ego_kind(self) -> str | None:
@@ -180,6 +224,22 @@ class Source:
             raise InputError(f"{self.path}: images are {w}x{h} but the calibration is for {k.width}x{k.height}")
 
 
+def frame_times(path: Path) -> list[float] | None:
+    """Each frame's presentation time in a video (s from the first), read from the
+    container by a pass over its frames (``grab``, about 7 ms a frame at 960x540): a
+    variable frame rate and dropped frames show, and the count is the true one. None
+    where the container gives no times (all zero)."""
+    with native_stderr():
+        cap = cv2.VideoCapture(str(path))
+        ms = []
+        while cap.grab():
+            ms.append(cap.get(cv2.CAP_PROP_POS_MSEC))
+        cap.release()
+    if len(ms) < 2 or not any(ms):
+        return None
+    return [(t - ms[0]) / 1000.0 for t in ms]
+
+
 class VideoSource(Source):
     """A video file, read sequentially and seeked only when a run resumes."""
 
@@ -192,12 +252,13 @@ class VideoSource(Source):
             raise InputError(f"cannot read video: {path}" + (f" ({noise[:160]})" if noise else ""))
         if calib_file is None:
             raise InputError(f"no calibration found for {path}; pass --calib FILE (make one with 'twin calibrate')")
-        n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
         fps = cap.get(cv2.CAP_PROP_FPS) or 30.0
+        times = frame_times(path)
+        n = len(times) if times else int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
         h, w = first.shape[:2]
         self._cap, self._pos, self._first = cap, 1, first
         super().__init__(path, "video", [path] * max(n, 1), calib_io.load(calib_file, w, h), fps=fps,
-                         timing="container" if cap.get(cv2.CAP_PROP_FPS) else "assumed")
+                         timestamps=times, timing="container" if times or cap.get(cv2.CAP_PROP_FPS) else "assumed")
 
     def _read(self, i: int) -> np.ndarray:
         if i == 0:

@@ -182,6 +182,13 @@ class Stage:
     def load_state(self, state: Any) -> None:
         """Restore :meth:`state_dict`'s value; ``None`` means a fresh start."""
 
+    def cut(self) -> None:
+        """The next frame does not follow the last one (stills, a gap in the numbering, a
+        scene cut): forget what ties frames together, but keep ids unique over the run
+        (a state's ``next_id`` carries over)."""
+        state = self.state_dict()
+        self.load_state({"next_id": state["next_id"]} if isinstance(state, dict) and "next_id" in state else None)
+
     def config_dict(self) -> dict:
         return dataclasses.asdict(self.config)
 

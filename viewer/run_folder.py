@@ -187,10 +187,15 @@ class RunFolder:
     @cached_property
     def timing_note(self) -> str | None:
         """A line for the viewers when the run's frame times were not measured (run.json
-        ``config.source.timing``): speeds then rest on an assumed frame rate."""
+        ``config.source.timing``): speeds then rest on an assumed frame rate; or when the
+        frames are unrelated stills."""
         cfg = self.run_json.get("config")
         src = cfg.get("source") if isinstance(cfg, dict) else None
-        if not isinstance(src, dict) or src.get("timing") != "assumed":
+        if not isinstance(src, dict):
+            return None
+        if src.get("timing") == "unrelated stills":
+            return "unrelated stills: every frame stands alone (no tracks, speeds or motion across frames)"
+        if src.get("timing") != "assumed":
             return None
         fps = src.get("fps")
         rate = f"{fps:g} fps" if isinstance(fps, (int, float)) else "a guessed rate"
