@@ -140,6 +140,7 @@ class Lanes(Stage):
 
     name = "lanes"
     provides = ("lanes",)
+    uses = ("ground",)
     Config = LaneConfig
     stateful = True
 
@@ -262,7 +263,8 @@ class Lanes(Stage):
 
     # -- stage ------------------------------------------------------------------------------
     def process(self, ctx: Context) -> dict:
-        camera = ctx.calib.camera
+        ground = ctx.product("ground")  # the measured road plane, where the ego stage found one
+        camera = ground.camera(ctx.calib.camera) if ground is not None else ctx.calib.camera
         image = ctx.frame.image
         det = self.detect(image, camera)
         if self.config.track:

@@ -470,7 +470,7 @@ class Motion(Stage):
     name = "motion"
     Config = MotionConfig
     consumes = ("objects.track_id", "objects.box", "lifted")
-    uses = ("objects.center", "objects.size", "objects.yaw", "objects.truncated", "flow", "disparity", "ego")
+    uses = ("objects.center", "objects.size", "objects.yaw", "objects.truncated", "flow", "disparity", "ego", "ground")
     refines = ("objects.motion", "objects.yaw")
     stateful = True
     state_types = (TrackMotion, Fit)
@@ -482,7 +482,8 @@ class Motion(Stage):
 
     def process(self, ctx: Context) -> dict:
         c = self.config
-        cam = ctx.calib.camera
+        ground = ctx.product("ground")  # the camera on the measured road plane, as lifting used it
+        cam = ground.camera(ctx.calib.camera) if ground is not None else ctx.calib.camera
         ego = ctx.get("ego") or ctx.frame.ego
         t = ctx.frame.timestamp
         dt = self.classifier.advance(t, ego)

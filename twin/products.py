@@ -25,7 +25,7 @@ PRODUCTS: dict[str, str] = {
               "center, size, confidence (ego frame, m) and near_depth, near_sigma (camera depth of the near "
               "face and its error, m) (stage lift)",
     "ground": "twin.products.GroundPlane: the road plane under the ego this frame (pitch, roll of the camera "
-              "to it, camera height), smoothed over time; lifting puts objects on it (stage ego)",
+              "to it, camera height), smoothed over time; lifting, lanes and motion use it (stage ego)",
     "shape_yaw": "dict[int, float]: heading (rad, ego frame) of vehicles from the rectangle fitted to their "
                  "stereo points seen from above, by object key (stage stereo)",
 }

@@ -6,7 +6,8 @@ ego speed and yaw rate).
 - ``--synth-seed S``: a ``twin synth`` sequence rendered on the fly with exact labels. Its
   labelled boxes are replayed through lifting, stereo (``--no-stereo``: left images only),
   tracking, flow and the motion stage (the source's exact ego motion, or with
-  ``--estimate-ego`` the ego stage's stereo estimate);
+  ``--estimate-ego`` the ego stage's estimate: stereo odometry, or with ``--no-stereo``
+  the road's homography from the left images);
   ``state_accuracy`` is the fraction of labelled vehicles and people, per object per
   frame after the first second, whose state (moving / parked / stopped) is exactly the
   label's ("unknown" counts as wrong).
@@ -54,7 +55,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--synth-seed", type=int, help="evaluate on a synthetic sequence of this seed instead")
     p.add_argument("--frames", type=int, default=90, help="synthetic frames (default: %(default)s)")
     p.add_argument("--preset", choices=("small", "kitti"), default="small", help="synthetic image size (default: %(default)s)")
-    p.add_argument("--estimate-ego", action="store_true", help="synthetic: withhold the exact ego motion, estimate it (ego stage)")
+    p.add_argument("--estimate-ego", action="store_true",
+                   help="synthetic: withhold the exact ego motion, estimate it (ego stage; mono with --no-stereo)")
     p.add_argument("--no-flow", action="store_true", help="synthetic: classify from the tracks alone")
     p.add_argument("--no-stereo", action="store_true", help="synthetic: the left images alone (no stereo stage)")
     p.add_argument("--boxes", choices=("gt",), default="gt", help="replay the labelled boxes (default)")
@@ -114,7 +116,7 @@ def run_synthetic(args: argparse.Namespace) -> dict:
     from twin.runner import Runner
     from twin.sources import open_source
     from twin.stages.detect import Detect, DetectConfig
-    from twin.stages.ego import Ego
+    from twin.stages.ego import Ego, EgoConfig
     from twin.stages.flow import Flow
     from twin.stages.lift import Lift
     from twin.stages.motion import Motion
@@ -139,9 +141,9 @@ def run_synthetic(args: argparse.Namespace) -> dict:
             stages.append(Flow())
         if not args.no_stereo:
             stages.append(Stereo())
-        if args.estimate_ego:
+        if args.estimate_ego:  # from the left images alone with --no-stereo
             source.ego = None
-            stages.append(Ego())
+            stages.append(Ego(EgoConfig(method="mono" if args.no_stereo else "auto")))
         summary = Runner(source, Path(tmp) / "run", stages).run(progress=not args.quiet)
         frames = _read_frames(Path(tmp) / "run" / "frames")
 
