@@ -161,6 +161,7 @@ def test_mask_debug_and_lane_documents():
     class Ctx:
         frame = type("F", (), {"image": img, "index": 0})()
         calib = type("C", (), {"camera": cam})()
+        product = staticmethod(lambda name: None)  # no measured road plane: the calibrated one
 
         @staticmethod
         def debug(name, image):
@@ -241,6 +242,7 @@ def test_state_round_trip():
     class Ctx:
         frame = type("F", (), {"image": img, "index": 0})()
         calib = type("C", (), {"camera": cam})()
+        product = staticmethod(lambda name: None)
         debug = staticmethod(lambda name, image: None)
 
     stage.process(Ctx)

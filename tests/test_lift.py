@@ -89,3 +89,28 @@ def test_empty_inputs():
     cam = Camera.mounted(K, 1.65)
     assert lift_ground(cam, np.zeros((0, 4)), np.zeros((0, 3)), np.zeros(0, bool))["center"].shape == (0, 3)
     assert lift_mounted(cam, np.zeros((0, 4)), 5.0, 1.0)[0].shape == (0, 3)
+
+
+def test_the_lift_stage_puts_objects_on_the_measured_road_plane():
+    """Where the ego stage measured the road plane (product ``ground``), lifting uses it:
+    a car on a road that tilts 0.03 rad against the calibration is placed where it is;
+    with the calibrated plane alone its bottom-edge cue is metres off."""
+    from twin.calib import Calibration
+    from twin.products import GroundPlane
+    from twin.stage import Context, FrameInput
+    from twin.stages.ego import road_down
+    from twin.stages.lift import Lift
+
+    calibrated = Camera.mounted(K, 1.65)
+    real = Camera.mounted(K, 1.65, pitch=0.03)  # the camera as the road ahead really sees it
+    box = box_of(real, (15.0, 0.0), SIZE_PRIORS["car"])
+    objects = [{"box": dict(zip(("x1", "y1", "x2", "y2"), map(float, box))), "cls": "car", "score": 0.9}]
+    frame = FrameInput(0, 0.0, Calibration(calibrated))
+    plane = GroundPlane.from_normal(calibrated, road_down(real), "mono")
+
+    def lifted_x(products):
+        out = Lift().process(Context(frame, None, {"objects": [dict(o) for o in objects]}, products))
+        return out["objects"][0]["center"][0]
+
+    on_plane, calibrated_only = abs(lifted_x({"ground": plane}) - 15.0), abs(lifted_x({}) - 15.0)
+    assert on_plane < 0.3 and calibrated_only > 3 * on_plane
