@@ -30,6 +30,7 @@ import statistics
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 
@@ -38,7 +39,8 @@ def main() -> None:
     from twin.lifting import lift_ground, measurement_cov
     from twin.sources import open_source
     from twin.stages.box_flow import box_motion, box_tracks
-    from twin.stages.ego import DenseGuess, EgoConfig, camera_to_ego, road_mask, road_motion, stereo_odometry
+    from twin.stages.ego import (DenseGuess, EgoConfig, box_mask, camera_to_ego, road_mask, road_motion,
+                                 stereo_odometry)
     from twin.stages.flow import FlowConfig, FlowEngine, analyse
     from twin.stages.motion import MotionClassifier, MotionConfig, flow_velocity
     from twin.vocab import SIZE_PRIORS
@@ -78,6 +80,7 @@ def main() -> None:
     parts: dict[str, list[float]] = {"flow": [], "ego": [], "classify": [], "total": []}
     ecfg = EgoConfig()
     masks = road_mask(cam, ecfg.road_range, ecfg.road_width / 2), road_mask(cam, 3 * ecfg.road_range, ecfg.road_width / 2)
+    outside = box_mask(masks[0].shape, boxes)
     for _ in range(args.repeats):
         clf = MotionClassifier(MotionConfig())
         prior = None
@@ -92,11 +95,8 @@ def main() -> None:
                 est = stereo_odometry(c, cr, p, cal, dt, ecfg, boxes, fr, guess)
                 speed, yaw_rate = (est.speed, est.yaw_rate) if est is not None else (0.0, 0.0)
             else:  # the mono method on the road outside the boxes, as the ego stage runs it
-                m = [x.copy() for x in masks]
-                for x in m:
-                    for x1, y1, x2, y2 in np.round(boxes).astype(int):
-                        x[max(y1, 0):y2 + 1, max(x1, 0):x2 + 1] = 0
-                rm = road_motion(fr.prev_grey, fr.grey, cam, m[0], m[1], [] if prior is None else [prior], ecfg,
+                road, reach = masks if outside is None else (cv2.bitwise_and(m, outside) for m in masks)
+                rm = road_motion(fr.prev_grey, fr.grey, cam, road, reach, [] if prior is None else [prior], ecfg,
                                  np.random.default_rng(i))
                 prior = rm.H if rm is not None else None
                 speed, yaw_rate = camera_to_ego(cam, rm.motion, dt) if rm is not None else (0.0, 0.0)

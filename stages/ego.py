@@ -91,7 +91,9 @@ def camera_to_ego(camera: Camera, motion: EgoMotion, dt: float) -> tuple[float, 
     return sign * dist / dt, dpsi / dt
 
 
-def _box_mask(shape: tuple[int, int], boxes: np.ndarray | None, s: float = 1.0) -> np.ndarray | None:
+def box_mask(shape: tuple[int, int], boxes: np.ndarray | None, s: float = 1.0) -> np.ndarray | None:
+    """uint8 mask of an image of ``shape``: 0 inside the ``boxes`` (scaled by ``s``), 255
+    elsewhere; None without boxes."""
     if boxes is None or not len(boxes):
         return None
     mask = np.full(shape, 255, np.uint8)
@@ -108,7 +110,7 @@ def grid_corners(img: np.ndarray, cell: int = 24, rel_threshold: float = 0.02, b
     spread over the whole image, weak road texture included."""
     small = cv2.pyrDown(img)
     eig = cv2.cornerMinEigenVal(small, 3, 3)
-    m = _box_mask(small.shape[:2], boxes, 0.5)
+    m = box_mask(small.shape[:2], boxes, 0.5)
     if m is not None:
         eig[m == 0] = 0
     if mask is not None:
@@ -489,16 +491,11 @@ class Ego(Stage):
         if key not in self._masks:
             self._masks = {key: (road_mask(camera, c.road_range, c.road_width / 2),
                                  road_mask(camera, 3 * c.road_range, c.road_width / 2))}
-        masks = self._masks[key]
-        if not len(boxes):
-            return masks
-        out = []
-        for m in masks:
-            m = m.copy()
-            for x1, y1, x2, y2 in np.round(boxes).astype(int):
-                m[max(y1, 0):max(y2 + 1, 0), max(x1, 0):max(x2 + 1, 0)] = 0
-            out.append(m)
-        return out[0], out[1]
+        road, reach = self._masks[key]
+        outside = box_mask(road.shape, boxes)
+        if outside is None:
+            return road, reach
+        return cv2.bitwise_and(road, outside), cv2.bitwise_and(reach, outside)
 
     def measure(self, ctx: Context, dt: float) -> tuple[EgoEstimate, np.ndarray] | None:
         """This frame's measurement and its variances (speed, yaw rate)."""
