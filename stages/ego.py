@@ -34,7 +34,7 @@ import numpy as np
 from twin.calib import Calibration
 from twin.errors import InputError
 from twin.geometry import Camera
-from twin.stage import Context, Stage, StageConfig, option
+from twin.stage import Context, FrameInput, Stage, StageConfig, option
 
 from twin.flowfield import EgoMotion, grey, sample_flow
 from twin.products import GroundPlane
@@ -73,10 +73,6 @@ class EgoEstimate:
     motion: EgoMotion  # camera motion between the frames
     inliers: int
     source: str
-
-    def as_scene(self) -> dict:
-        return {"speed": round(float(self.speed), 4), "yaw_rate": round(float(self.yaw_rate), 5),
-                "source": self.source}
 
 
 def camera_to_ego(camera: Camera, motion: EgoMotion, dt: float) -> tuple[float, float]:
@@ -497,16 +493,19 @@ class Ego(Stage):
             return road, reach
         return cv2.bitwise_and(road, outside), cv2.bitwise_and(reach, outside)
 
+    def method(self, frame: FrameInput) -> str:
+        """The method for this frame: ``auto`` is stereo where the frame has a right image."""
+        if self.config.method != "auto":
+            return self.config.method
+        return "stereo" if (frame.calib.baseline and frame.load_right is not None) else "mono"
+
     def measure(self, ctx: Context, dt: float) -> tuple[EgoEstimate, np.ndarray] | None:
         """This frame's measurement and its variances (speed, yaw rate)."""
         c = self.config
         f, p = ctx.frame, ctx.previous
         objects = ctx.objects
         boxes = objects.xyxy[objects.has("box")]
-        method = c.method
-        if method == "auto":
-            method = "stereo" if (f.calib.baseline and f.load_right is not None) else "mono"
-        if method == "stereo":
+        if self.method(f) == "stereo":
             if f.right is None:
                 raise InputError("ego method 'stereo' needs a stereo source (left and right images)")
             est = stereo_odometry(f.image, f.right, p.image, f.calib, dt, c, boxes, ctx.product("flow"), self.guess)
@@ -557,7 +556,7 @@ class Ego(Stage):
             if self.filter is None:
                 return out
             self.filter.predict(dt, c.accel, c.yaw_accel)
-            source = "mono" if c.method != "stereo" else "stereo"
+            source = self.method(f)
         else:
             est, var = got
             z = np.array([est.speed, est.yaw_rate])
