@@ -39,7 +39,7 @@ from . import __version__
 from .errors import InputError
 from .io import atomic_write_bytes, atomic_write_text, dumps, read_json_object, write_image, write_json
 from .schema import SCHEMA_VERSION, Frame
-from .sources import Source, scene_cut
+from .sources import Continuity, Source
 from .state import decode, encode
 from .plan import merge_fragment, order_stages, providers, scene_document
 from .products import PRODUCTS
@@ -131,6 +131,7 @@ class Runner:
         self.timings = Timings()
         self._state_at: dict[str, int] = {}
         self._last: FrameInput | None = None
+        self.continuity = Continuity(source)  # which frames follow the one before (cuts)
         self._lock: RunLock | None = None
         self._stage_ms = 0.0
 
@@ -245,14 +246,6 @@ class Runner:
         except (ValueError, TypeError, KeyError, AttributeError) as e:
             raise InputError(f"{self._checkpoint(i)}: stage '{stage.name}' state does not fit ({e}); "
                              "delete the file to recompute") from None
-
-    def _follows(self, i: int, f: FrameInput) -> bool:
-        """Whether frame ``i`` continues frame ``i - 1``: not the first, not a cut the
-        source knows (a gap in the numbering, stills), not a scene cut in the images."""
-        if i == 0 or i in self.source.cuts:
-            return False
-        p = self._frame(i - 1)
-        return p.load_image is None or f.load_image is None or not scene_cut(p.image, f.image)
 
     def _ensure_state(self, stage: Stage, i: int) -> None:
         """Bring a stateful stage's memory to "after frame i-1"."""
@@ -369,7 +362,8 @@ class Runner:
             raise StageError(f"cannot resume: fragment of stage '{missing[0]}' for frame {i} is missing")
         again = self._recompute(i, run)
         active = [s for s in self.stages if s.name in run | again]
-        follows = any(s.needs_previous or s.stateful for s in active) and self._follows(i, f)
+        follows = i > 0 and any(s.needs_previous or s.stateful for s in active) and \
+            self.continuity.follows(self._frame(i - 1), f)
         prev = self._frame(i - 1) if follows and any(s.needs_previous for s in active) else None
         image = f.image_path
         if write and image is None and f.load_image is not None:  # video: keep the frame for the viewers

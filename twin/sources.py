@@ -73,23 +73,53 @@ def numbering_cuts(files: list[Path]) -> frozenset[int]:
     return frozenset(int(i) + 1 for i in np.flatnonzero(steps > 3 * usual))
 
 
-def scene_cut(a: np.ndarray, b: np.ndarray) -> bool:
-    """Whether image ``b`` starts another scene than ``a`` (an edited video's cut): their
-    64x48 grey thumbnails barely correlate (normalised correlation < 0.3) and their
-    brightness histograms overlap little (< 0.85). Consecutive driving frames, even a
-    few metres apart, stay above 0.45 and 0.9 (KITTI, Tesla); unrelated KITTI pictures
-    have medians of 0.22 and 0.71. A blank frame is no cut."""
-    def thumb(img: np.ndarray) -> np.ndarray:
-        g = img if img.ndim == 2 else cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
-        return cv2.resize(g, (64, 48), interpolation=cv2.INTER_AREA)
+def thumbnail(image: np.ndarray) -> np.ndarray:
+    """The 64x48 grey thumbnail :func:`scene_cut` compares."""
+    grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    return cv2.resize(grey, (64, 48), interpolation=cv2.INTER_AREA)
 
-    ta, tb = thumb(a), thumb(b)
+
+def thumbnails_cut(ta: np.ndarray, tb: np.ndarray) -> bool:
+    """:func:`scene_cut` on two :func:`thumbnail` images."""
     if min(ta.std(), tb.std()) < 4.0:
         return False  # a blank frame (a dropout, a flash) shows no scene to compare
     x, y = ta.astype(np.float32) - ta.mean(), tb.astype(np.float32) - tb.mean()
     corr = float((x * y).sum()) / max(float(np.sqrt((x * x).sum() * (y * y).sum())), 1e-9)
     ha, hb = (np.bincount(t.ravel() // 8, minlength=32) / t.size for t in (ta, tb))
     return corr < 0.3 and float(np.minimum(ha, hb).sum()) < 0.85
+
+
+def scene_cut(a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether image ``b`` starts another scene than ``a`` (an edited video's cut): their
+    64x48 grey thumbnails barely correlate (normalised correlation < 0.3) and their
+    brightness histograms overlap little (< 0.85). Consecutive driving frames, even a
+    few metres apart, stay above 0.45 and 0.9 (KITTI, Tesla); unrelated KITTI pictures
+    have medians of 0.22 and 0.71. A blank frame is no cut."""
+    return thumbnails_cut(thumbnail(a), thumbnail(b))
+
+
+class Continuity:
+    """Which frames of a source continue the frame before: not the first, not a cut the
+    source knows (``Source.cuts``: a gap in the numbering, stills), not a scene cut in
+    the images. The last frames' thumbnails are kept, so each image is shrunk once."""
+
+    def __init__(self, source: Source) -> None:
+        self.source = source
+        self._thumbs: dict[int, np.ndarray] = {}
+
+    def _thumb(self, f: FrameInput) -> np.ndarray:
+        if f.index not in self._thumbs:
+            self._thumbs = {k: v for k, v in self._thumbs.items() if abs(k - f.index) <= 1}
+            self._thumbs[f.index] = thumbnail(f.image)
+        return self._thumbs[f.index]
+
+    def follows(self, prev: FrameInput, cur: FrameInput) -> bool:
+        """Whether ``cur`` continues ``prev``, the frame before it."""
+        if cur.index == 0 or cur.index in self.source.cuts:
+            return False
+        if prev.load_image is None or cur.load_image is None:
+            return True
+        return not thumbnails_cut(self._thumb(prev), self._thumb(cur))
 
 
 def list_images(folder: Path) -> list[Path]:
