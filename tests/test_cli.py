@@ -93,3 +93,8 @@ def test_calibrate_measures_the_mounting_on_road_frames(tmp_path):
     assert "median of" in res.stdout
     assert_one_line_error(twin("calibrate", data_path("carnd", "camera_cal"), "--out", tmp_path / "d.yaml",
                                "--road", data_path("carnd", "videos"), "--pitch", "0.1"), "not both")
+    # chessboard pictures are no drive: one error line, and no calibration file left behind
+    res = twin("calibrate", data_path("carnd", "camera_cal"), "--board", "9x6", "--out", tmp_path / "e.yaml",
+               "--road", data_path("carnd", "camera_cal"))
+    assert res.returncode != 0 and len(res.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "e.yaml").exists()

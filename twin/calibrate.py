@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import tempfile
 from pathlib import Path
+from typing import Callable
 
 import cv2
 import numpy as np
@@ -12,8 +14,9 @@ from . import calib as calib_io
 from .calib import Calibration
 from .errors import InputError
 from .geometry import Camera, Intrinsics
-from .sources import IMAGE_EXTS, list_images
-from .stage import Stage
+from .products import GroundPlane
+from .sources import IMAGE_EXTS, Continuity, Source, list_images, open_source
+from .stage import Context, FrameInput, Stage
 
 
 def parse_board(text: str) -> tuple[int, int]:
@@ -51,30 +54,43 @@ def find_corners(gray: np.ndarray, board: tuple[int, int]) -> np.ndarray | None:
     return cv2.cornerSubPix(gray, corners, (11, 11), (-1, -1), criteria)
 
 
-def road_mounting(road: Path, calib_file: Path, ego: Stage, progress: bool = True) -> tuple[float, float, int, float]:
-    """The camera's pitch and roll to the road, from a drive's frames in ``road`` (a video
+def road_planes(source: Source, ego: Stage, objects: Callable[[FrameInput], list[dict]] | None = None,
+                last: int | None = None, progress: bool = False) -> dict[int, GroundPlane]:
+    """The ``ego`` stage's road plane (product ``ground``) at each frame of ``source`` up to
+    ``last``, the frames run in order as a run would (a frame that does not follow the one
+    before has none: :class:`twin.sources.Continuity`); ``objects`` gives a frame's object
+    rows, whose boxes are left out of the road. Frames without a plane are absent."""
+    follows = Continuity(source)
+    planes: dict[int, GroundPlane] = {}
+    prev = None
+    n = len(source) if last is None else last + 1
+    for i in tqdm(range(n), unit="frame", disable=None if progress else True, desc="road"):
+        f = source.frame(i)
+        if prev is not None and not follows.follows(prev, f):
+            ego.cut()
+            prev = None
+        ctx = Context(f, prev, {"objects": objects(f) if objects else []}, {}, stage=ego.name)
+        ego.process(ctx)
+        if "ground" in ctx.provided:
+            planes[i] = ctx.provided["ground"]
+        prev = f
+    return planes
+
+
+def road_mounting(source: Source, ego: Stage, progress: bool = True) -> tuple[float, float, int, float]:
+    """The camera's pitch and roll to the road, from a drive's frames (``source``, a video
     or image folder of the calibrated camera): the ``ego`` stage's road plane per frame
     (mono: the road's homography between frames, unsmoothed), the median over the frames
     that measured it. Returns pitch, roll (rad, as :func:`twin.geometry.mounting_rotation`),
     the frames used and the pitch's median absolute deviation."""
-    from twin.sources import open_source
-    from twin.stage import Context
-
-    source = open_source(road, calib_file)
     source.choose_ego("images")
-    angles, prev = [], None
-    for i in tqdm(range(len(source)), unit="frame", disable=None if progress else True, desc="road"):
-        f = source.frame(i)
-        ctx = Context(f, prev, {"objects": []}, {}, stage="ego")
-        ego.process(ctx)
-        plane = ctx.provided.get("ground")
-        if plane is not None and plane.updated:
-            cam = plane.camera(f.calib.camera)
-            angles.append((cam.pitch, cam.roll))
-        prev = f
+    cam = source.calib.camera
+    angles = [(c.pitch, c.roll) for c in (p.camera(cam) for p in road_planes(source, ego, progress=progress).values()
+                                          if p.updated)]
     if len(angles) < 5:
-        raise InputError(f"{road}: the road plane was measured on {len(angles)} of {len(source)} frames; --road needs "
-                         "at least 5 (consecutive frames of a drive, the road ahead in view, the car moving)")
+        raise InputError(f"{source.path}: the road plane was measured on {len(angles)} of {len(source)} frames; "
+                         "--road needs at least 5 (consecutive frames of a drive, the road ahead in view, the car "
+                         "moving)")
     a = np.array(angles)
     pitch, roll = np.median(a, axis=0)
     return float(pitch), float(roll), len(a), float(np.median(np.abs(a[:, 0] - pitch)))
@@ -110,21 +126,22 @@ def calibrate_chessboard(items: list[str], board_text: str, square: float, out: 
     intr = Intrinsics(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]),
                       int(size[0]), int(size[1]), tuple(float(d) for d in dist.ravel()))
     cal = Calibration(Camera.mounted(intr, height, pitch))
-    calib_io.save(cal, out, {"calibration": {"rms_px": round(float(rms), 4), "images_used": len(used),
-                                             "images_total": len(files), "board": list(board),
-                                             "square_m": square,
-                                             "mounting_note": "height and pitch given on the command line"}})
+    info = {"rms_px": round(float(rms), 4), "images_used": len(used), "images_total": len(files),
+            "board": list(board), "square_m": square, "mounting_note": "height and pitch given on the command line"}
+    if road is not None:
+        with tempfile.TemporaryDirectory() as tmp:  # the lens alone, for reading the drive: --out is written once
+            lens = Path(tmp) / "lens.yaml"
+            calib_io.save(cal, lens)
+            pitch, roll, n, mad = road_mounting(open_source(road, lens), road_stage, progress)
+        cal = Calibration(Camera.mounted(intr, height, pitch, roll))
+        info["mounting_note"] = (f"height given on the command line; pitch and roll measured on {n} road frames of "
+                                 f"{road} (pitch spread {mad:.4f} rad)")
+    calib_io.save(cal, out, {"calibration": info})
     if skipped:
         print(f"skipped {len(skipped)} image(s) not {size[0]}x{size[1]}: {', '.join(skipped)}")
     print(f"board found in {len(used)}/{len(files)} images; RMS reprojection error {rms:.3f} px")
     print(f"fx={intr.fx:.2f} fy={intr.fy:.2f} cx={intr.cx:.2f} cy={intr.cy:.2f} dist={np.round(dist.ravel(), 4).tolist()}")
     if road is not None:
-        pitch, roll, n, mad = road_mounting(road, out, road_stage, progress)
-        cal = Calibration(Camera.mounted(intr, height, pitch, roll))
-        calib_io.save(cal, out, {"calibration": {
-            "rms_px": round(float(rms), 4), "images_used": len(used), "images_total": len(files), "board": list(board),
-            "square_m": square, "mounting_note": f"height given on the command line; pitch and roll measured on "
-                                                 f"{n} road frames of {road} (pitch spread {mad:.4f} rad)"}})
         print(f"road: pitch {pitch:.4f} rad, roll {roll:.4f} rad (median of {n} frames, pitch spread {mad:.4f} rad)")
     print(f"wrote {out}")
     if road is None:

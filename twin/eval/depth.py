@@ -388,25 +388,20 @@ def measured_ground(root: Path, stems: set[str], boxes_for: BoxSource) -> dict:
     measures it (mono: the road's homography from the frame before, smoothed over the
     drive; the objects' boxes left out): frame stem -> :class:`twin.products.GroundPlane`;
     a frame without a measure (the first, or one after a gap) is absent."""
+    from twin.calibrate import road_planes
     from twin.sources import open_source
-    from twin.stage import Context
     from twin.stages.ego import Ego, EgoConfig
 
     source = open_source(root)
     source.choose_ego("images")
-    ego = Ego(EgoConfig(method="mono"))
-    planes, prev = {}, None
-    last = max((i for i, p in enumerate(source.left) if p.stem in stems), default=-1)
-    for i in range(last + 1):
-        f = source.frame(i)
-        objects = [{"box": dict(zip(("x1", "y1", "x2", "y2"), map(float, b.box)))}
-                   for b in boxes_for(source.left[i].stem, f.image)]
-        ctx = Context(f, prev, {"objects": objects}, {}, stage="ego")
-        ego.process(ctx)
-        if "ground" in ctx.provided and source.left[i].stem in stems:
-            planes[source.left[i].stem] = ctx.provided["ground"]
-        prev = f
-    return planes
+    stem = [p.stem for p in source.left]
+    last = max((i for i, s in enumerate(stem) if s in stems), default=-1)
+
+    def objects(f) -> list[dict]:
+        return [{"box": dict(zip(("x1", "y1", "x2", "y2"), map(float, b.box)))} for b in boxes_for(stem[f.index], f.image)]
+
+    planes = road_planes(source, Ego(EgoConfig(method="mono")), objects, last) if last >= 0 else {}
+    return {stem[i]: p for i, p in planes.items() if stem[i] in stems}
 
 
 def _classes(args: argparse.Namespace) -> set[str]:
