@@ -264,7 +264,7 @@ class Lanes(Stage):
     # -- stage ------------------------------------------------------------------------------
     def process(self, ctx: Context) -> dict:
         ground = ctx.product("ground")  # the measured road plane, where the ego stage found one
-        camera = ground.camera(ctx.calib.camera) if ground is not None else ctx.calib.camera
+        camera = ground.camera if ground is not None else ctx.calib.camera
         image = ctx.frame.image
         det = self.detect(image, camera)
         if self.config.track:

@@ -54,7 +54,7 @@ class Lift(Stage):
     def process(self, ctx: Context) -> dict:
         c = self.config
         ground = ctx.product("ground")
-        cam = ground.camera(ctx.calib.camera) if ground is not None else ctx.calib.camera
+        cam = ground.camera if ground is not None else ctx.calib.camera
         objs = ctx.objects
         objs = objs[objs.has("box")]
         res = lift_ground(cam, objs.xyxy, size_priors(objs.cls), objs.flag("truncated"), c.horizon_margin,

@@ -483,7 +483,7 @@ class Motion(Stage):
     def process(self, ctx: Context) -> dict:
         c = self.config
         ground = ctx.product("ground")  # the camera on the measured road plane, as lifting used it
-        cam = ground.camera(ctx.calib.camera) if ground is not None else ctx.calib.camera
+        cam = ground.camera if ground is not None else ctx.calib.camera
         ego = ctx.get("ego") or ctx.frame.ego
         t = ctx.frame.timestamp
         dt = self.classifier.advance(t, ego)

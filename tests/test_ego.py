@@ -98,7 +98,7 @@ def test_ground_plane_from_a_normal_is_the_camera_mounted_on_it():
     k = Intrinsics(700.0, 700.0, 600.0, 180.0, 1200, 370)
     tilted = Camera.mounted(k, 1.6, pitch=0.035, roll=-0.012)
     plane = GroundPlane.from_normal(Camera.mounted(k, 1.6), road_down(tilted), "mono")
-    got = plane.camera(Camera.mounted(k, 1.6))
+    got = plane.camera
     assert got.pitch == pytest.approx(0.035, abs=1e-9) and got.roll == pytest.approx(-0.012, abs=1e-9)
     assert plane.as_scene() == {"pitch": 0.035, "roll": -0.012, "height": 1.6, "source": "mono"}
 

@@ -84,9 +84,8 @@ def road_mounting(source: Source, ego: Stage, progress: bool = True) -> tuple[fl
     that measured it. Returns pitch, roll (rad, as :func:`twin.geometry.mounting_rotation`),
     the frames used and the pitch's median absolute deviation."""
     source.choose_ego("images")
-    cam = source.calib.camera
-    angles = [(c.pitch, c.roll) for c in (p.camera(cam) for p in road_planes(source, ego, progress=progress).values()
-                                          if p.updated)]
+    angles = [(p.camera.pitch, p.camera.roll) for p in road_planes(source, ego, progress=progress).values()
+              if p.updated]
     if len(angles) < 5:
         raise InputError(f"{source.path}: the road plane was measured on {len(angles)} of {len(source)} frames; "
                          "--road needs at least 5 (consecutive frames of a drive, the road ahead in view, the car "

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .geometry import Camera, Intrinsics, transform
+from .geometry import Camera, transform
 
 #: name -> what it is (the type and its convention)
 PRODUCTS: dict[str, str] = {
@@ -56,13 +56,13 @@ class GroundPlane:
     """The road plane under the ego, measured this frame: the camera's mounting relative
     to it, which replaces the calibrated one where objects are put on the road.
 
-    Convention: ``T_ego_cam`` as :class:`twin.geometry.Camera`'s, with the ego frame's z
-    axis the plane's up; in the scene, its ``pitch`` and ``roll`` (rad, as
+    Convention: ``camera`` is the frame's calibrated camera mounted on the plane (its ego
+    frame's z axis the plane's up); in the scene, its ``pitch`` and ``roll`` (rad, as
     :func:`twin.geometry.mounting_rotation`) and ``height`` of the optical centre above the road, m;
     ``source`` says what measured it ("mono": the road's homography between frames,
     whose scale is the calibrated height; "stereo")."""
 
-    T_ego_cam: np.ndarray
+    camera: Camera
     source: str
     updated: bool = True  # measured on this frame (else carried from an earlier one)
 
@@ -84,13 +84,9 @@ class GroundPlane:
             Q = np.eye(3) + s * Kx + (1 - c) * Kx @ Kx  # Rodrigues: turns up onto z
         t = calibrated.t.copy()
         t[2] = calibrated.height if height is None else height
-        return cls(transform(Q @ calibrated.R, t), source, updated)
-
-    def camera(self, calibrated: Camera) -> Camera:
-        """The calibrated camera mounted on this plane."""
-        return Camera(calibrated.intrinsics, self.T_ego_cam)
+        return cls(Camera(calibrated.intrinsics, transform(Q @ calibrated.R, t)), source, updated)
 
     def as_scene(self) -> dict:
-        cam = Camera(Intrinsics(1.0, 1.0, 0.0, 0.0, 1, 1), self.T_ego_cam)
+        cam = self.camera
         return {"pitch": round(cam.pitch, 5), "roll": round(cam.roll, 5), "height": round(cam.height, 4),
                 "source": self.source}

@@ -357,7 +357,7 @@ def evaluate_kitti_raw(root: Path, args: argparse.Namespace, boxes_for: BoxSourc
         arr = np.array([b.box for b in bxs])
         # the lifting stage's near-face depth: ground plane and class height, fused
         plane = planes.get(img_path.stem)
-        lifted = lift_ground(plane.camera(camera) if plane else camera, arr, size_priors([b.cls for b in bxs]),
+        lifted = lift_ground(plane.camera if plane else camera, arr, size_priors([b.cls for b in bxs]),
                              arr[:, 3] >= h - 2, height_sigma=height_sigmas([b.cls for b in bxs]))
         z = lifted["near_depth"]
         ok = np.isfinite(z) & (z > 0)
