@@ -73,19 +73,17 @@ def test_bad_values_are_rejected_naming_the_option(stage, option, value):
     assert "\n" not in msg
 
 
-def test_message_names_value_and_range():
-    with pytest.raises(ValueError, match=r"^option 'score_threshold' takes a number in \[0, 1\], got 5$"):
-        make_config(STAGES["detect"].Config, {"score_threshold": "5"})
-    with pytest.raises(ValueError, match=r"^option 'max_age' takes an integer >= 0, got -5$"):
-        make_config(STAGES["track"].Config, {"max_age": "-5"})
-    with pytest.raises(ValueError, match=r"^option 'iou' takes a finite number in \[0, 1\], got nan$"):
-        make_config(STAGES["detect"].Config, {"iou": "nan"})
-    with pytest.raises(ValueError, match=r"^option 'block_size' takes an odd integer >= 1, got 4$"):
-        make_config(STAGES["stereo"].Config, {"block_size": "4"})
-    with pytest.raises(ValueError, match=r"^option 'mode' takes one of sgbm, hh, sgbm3way, hh4, got 'x'$"):
-        make_config(STAGES["stereo"].Config, {"mode": "x"})
-    with pytest.raises(ValueError, match=r"^option 'max_age' takes an integer, got '1.5'$"):
-        make_config(STAGES["track"].Config, {"max_age": "1.5"})
+@pytest.mark.parametrize("stage,option,value,message", [
+    ("detect", "score_threshold", "5", r"^option 'score_threshold' takes a number in \[0, 1\], got 5$"),
+    ("track", "max_age", "-5", r"^option 'max_age' takes an integer >= 0, got -5$"),
+    ("detect", "iou", "nan", r"^option 'iou' takes a finite number in \[0, 1\], got nan$"),
+    ("stereo", "block_size", "4", r"^option 'block_size' takes an odd integer >= 1, got 4$"),
+    ("stereo", "mode", "x", r"^option 'mode' takes one of sgbm, hh, sgbm3way, hh4, got 'x'$"),
+    ("track", "max_age", "1.5", r"^option 'max_age' takes an integer, got '1.5'$"),
+])
+def test_message_names_value_and_range(stage, option, value, message):
+    with pytest.raises(ValueError, match=message):
+        make_config(STAGES[stage].Config, {option: value})
 
 
 GOOD = [
