@@ -36,10 +36,11 @@ import numpy as np
 
 def main() -> None:
     from twin.flowfield import EgoMotion, grey
+    from twin.geometry import box_mask
     from twin.lifting import lift_ground, measurement_cov
     from twin.sources import open_source
     from twin.stages.box_flow import box_motion, box_tracks
-    from twin.stages.ego import (DenseGuess, EgoConfig, box_mask, camera_to_ego, road_mask, road_motion,
+    from twin.stages.ego import (DenseGuess, EgoConfig, camera_to_ego, road_mask, road_motion,
                                  stereo_odometry)
     from twin.stages.flow import FlowConfig, FlowEngine, analyse
     from twin.stages.motion import MotionClassifier, MotionConfig, flow_velocity

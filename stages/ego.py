@@ -33,7 +33,7 @@ import numpy as np
 
 from twin.calib import Calibration
 from twin.errors import InputError
-from twin.geometry import Camera
+from twin.geometry import Camera, box_mask
 from twin.stage import Context, FrameInput, Stage, StageConfig, option
 
 from twin.flowfield import EgoMotion, grey, sample_flow
@@ -85,17 +85,6 @@ def camera_to_ego(camera: Camera, motion: EgoMotion, dt: float) -> tuple[float, 
     dist = float(np.linalg.norm(te))
     sign = 1.0 if te[0] >= 0 else -1.0
     return sign * dist / dt, dpsi / dt
-
-
-def box_mask(shape: tuple[int, int], boxes: np.ndarray | None, s: float = 1.0) -> np.ndarray | None:
-    """uint8 mask of an image of ``shape``: 0 inside the ``boxes`` (scaled by ``s``), 255
-    elsewhere; None without boxes."""
-    if boxes is None or not len(boxes):
-        return None
-    mask = np.full(shape, 255, np.uint8)
-    for x1, y1, x2, y2 in np.round(np.asarray(boxes) * s).astype(int):
-        mask[max(y1, 0):max(y2 + 1, 0), max(x1, 0):max(x2 + 1, 0)] = 0
-    return mask
 
 
 def grid_corners(img: np.ndarray, cell: int = 24, rel_threshold: float = 0.02, boxes: np.ndarray | None = None,

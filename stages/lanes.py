@@ -35,8 +35,9 @@ import cv2
 import numpy as np
 
 from twin.errors import InputError
-from twin.geometry import BevGrid, Camera
+from twin.geometry import BevGrid, Camera, box_mask
 from twin.stage import Context, Stage, StageConfig, option
+from twin.vocab import VEHICLES
 
 from . import lanes_geometry as lg
 
@@ -49,7 +50,7 @@ class LaneConfig(StageConfig):
     onnx_mean: str = "0,0,0"  # RGB, after /255
     onnx_std: str = "1,1,1"
     onnx_threshold: float = option(0.5, 0, 1)
-    scale: float = option(0.5, 0.1, 1)  # working resolution of the mask
+    work_width: int = option(640, 64)  # width of the mask's working image, px (never above the frame's)
     x_min: float = option(3.0, gt=0)  # nearest ground seen (raise it above a visible bonnet), m
     x_max: float = option(60.0, gt=0)  # farthest ground searched for paint, m
     y_half: float = option(10.0, gt=0)  # lateral half width of the road region, m
@@ -140,7 +141,10 @@ class Lanes(Stage):
 
     name = "lanes"
     provides = ("lanes",)
-    uses = ("ground",)
+    # the measured road plane; object boxes hide the road (no paint is read inside them) and
+    # placed vehicles end the lanes that would run through them; the ego motion carries the
+    # tracks from frame to frame
+    uses = ("ground", "objects.box", "objects.center", "objects.size", "objects.yaw", "ego")
     Config = LaneConfig
     stateful = True
 
@@ -149,8 +153,6 @@ class Lanes(Stage):
         c = self.config
         if c.backend not in ("classical", "onnx"):
             raise InputError(f"lanes: backend must be 'classical' or 'onnx', got '{c.backend}'")
-        if not 0.1 <= c.scale <= 1.0:
-            raise InputError(f"lanes: scale must be within 0.1..1, got {c.scale}")
         if c.x_max <= c.x_min or c.x_min <= 0:
             raise InputError(f"lanes: need 0 < x_min < x_max, got {c.x_min}, {c.x_max}")
         self.mask_params = lg.MaskParams(
@@ -168,28 +170,44 @@ class Lanes(Stage):
 
     # -- state ----------------------------------------------------------------------------
     def state_dict(self) -> dict:
-        return {"tracks": self.tracks, "next_id": self.next_id}
+        return {"tracks": self.tracks, "next_id": self.next_id, "frames": self.frames, "time": self.time}
 
     def load_state(self, state: Any) -> None:
         state = state or {}
         self.tracks: list[dict] = [dict(t) for t in state.get("tracks", [])]
         self.next_id: int = int(state.get("next_id", 0))
+        self.frames: int = int(state.get("frames", 0))  # frames of this sequence so far
+        self.time: float | None = state.get("time")  # timestamp of the last frame
 
     # -- detection (no memory) -------------------------------------------------------------
     def region(self, camera: Camera) -> lg.RoadRegion:
         c = self.config
-        key = (camera.intrinsics, camera.T_ego_cam.tobytes(), c.scale, c.x_min, c.x_max, c.y_half, c.paint_width)
+        key = (camera.intrinsics, camera.T_ego_cam.tobytes(), c.work_width, c.x_min, c.x_max, c.y_half, c.paint_width)
         if key != self._region_key:
-            self._region = lg.road_region(camera, c.scale, c.x_min, c.x_max, c.y_half, c.paint_width)
+            # one working size for every input: paint is as many pixels wide at 512 px as at 1920
+            scale = min(1.0, c.work_width / camera.intrinsics.width)
+            self._region = lg.road_region(camera, scale, c.x_min, c.x_max, c.y_half, c.paint_width)
             self._region_key = key
             self._cache = {}
             self._bev_maps = None
         assert self._region is not None
         return self._region
 
-    def lane_mask(self, image: np.ndarray, camera: Camera) -> tuple[np.ndarray, np.ndarray, tuple]:
+    def lane_mask(self, image: np.ndarray, camera: Camera,
+                  boxes: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, tuple]:
         """Working-scale lane mask (uint8 0/255), the HLS rows of the road region and the
-        mask pixels ``(rows, cols)`` counted from the region's first row."""
+        mask pixels ``(rows, cols)`` counted from the region's first row; no pixel lies
+        inside ``boxes`` (``(N, 4)`` x1 y1 x2 y2, full-resolution pixels)."""
+        mask, hls, (rr, cc) = self._mask(image, camera)
+        outside = box_mask(mask.shape, boxes, self._region.scale)
+        if outside is not None:
+            v0 = self._region.v0
+            keep = outside[rr + v0, cc] > 0
+            mask[rr[~keep] + v0, cc[~keep]] = 0
+            rr, cc = rr[keep], cc[keep]
+        return mask, hls, (rr, cc)
+
+    def _mask(self, image: np.ndarray, camera: Camera) -> tuple[np.ndarray, np.ndarray, tuple]:
         region = self.region(camera)
         k = camera.intrinsics
         if image.shape[:2] != (k.height, k.width):
@@ -210,10 +228,11 @@ class Lanes(Stage):
         small = cv2.resize(image, (W, H), interpolation=cv2.INTER_AREA)[v0:]
         return mask, cv2.cvtColor(small, cv2.COLOR_BGR2HLS), np.nonzero(m)
 
-    def detect(self, image: np.ndarray, camera: Camera) -> Detection:
-        """Mask and fitted lanes of one frame, with colour, style, double lines and sides."""
+    def detect(self, image: np.ndarray, camera: Camera, boxes: np.ndarray | None = None) -> Detection:
+        """Mask and fitted lanes of one frame, with colour, style, double lines and sides;
+        ``boxes`` (object boxes, full-resolution pixels) hide the road."""
         region = self.region(camera)
-        mask, hls, (rr, cc) = self.lane_mask(image, camera)
+        mask, hls, (rr, cc) = self.lane_mask(image, camera, boxes)
         flat = rr * region.gx.shape[1] + cc
         gx = region.gx.ravel()[flat].astype(np.float64)
         gy = region.gy.ravel()[flat].astype(np.float64)
@@ -244,7 +263,7 @@ class Lanes(Stage):
         x_to = min(self.config.style_x_max, self.config.x_max, max(f.x_end + 1.0, x_vis + 6.0))
         if x_to - x_vis < 6.0:
             return "unknown"
-        s = self.config.scale
+        s = self._region.scale
         uv, ok = lg.lane_image_points(f.coeffs, camera, x_vis, x_to, 80, geometric=False)
         if ok.sum() < 2:
             return "unknown"
@@ -266,13 +285,17 @@ class Lanes(Stage):
         ground = ctx.product("ground")  # the measured road plane, where the ego stage found one
         camera = ground.camera if ground is not None else ctx.calib.camera
         image = ctx.frame.image
-        det = self.detect(image, camera)
+        objects = ctx.objects
+        det = self.detect(image, camera, objects.xyxy[objects.has("box")])
         if self.config.track:
-            self.tracks, self.next_id, report = lg.track_lanes(self.tracks, det.fits, self.next_id, self.track_params)
+            motion = self._motion(ctx)
+            self.tracks, self.next_id, report = lg.track_lanes(self.tracks, det.fits, self.next_id, self.track_params,
+                                                               motion, self.frames)
+            self.frames += 1
+            self.time = ctx.frame.timestamp
         else:
-            report = []
-            for i, f in enumerate(det.fits):
-                report.append(lg.track_from(f, i, f.coeffs, 1, 0))
+            report = [lg.track_from(f, i, f.coeffs, 1, 0) for i, f in enumerate(det.fits)]
+        report = lg.end_at_vehicles(report, vehicle_footprints(objects))
         lanes = [self.lane_doc(t) for t in report]
         k = camera.intrinsics
         # drawn only when the run saves debug images
@@ -280,6 +303,17 @@ class Lanes(Stage):
         ctx.debug("bev", lambda: self.draw_bev(image, camera, det, lanes))
         ctx.debug("overlay", lambda: draw_overlay(image, camera, lanes))
         return {"lanes": lanes}
+
+    def _motion(self, ctx: Context) -> tuple[float, float] | None:
+        """How far the ego drove and turned since the last frame, from the scene's ego
+        motion (None without one)."""
+        ego = ctx.get("ego") or ctx.frame.ego or {}
+        if self.time is None or ego.get("speed") is None:
+            return None
+        dt = ctx.frame.timestamp - self.time
+        if not 0 < dt < 1.0:
+            return None
+        return float(ego["speed"]) * dt, float(ego.get("yaw_rate") or 0.0) * dt
 
     def lane_doc(self, t: dict) -> dict:
         c = np.asarray(t["coeffs"], np.float64)
@@ -330,6 +364,13 @@ class Lanes(Stage):
             cv2.line(bev, (0, r), (8, r), (200, 200, 200), 1)
             cv2.putText(bev, f"{xm} m", (10, r + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (200, 200, 200), 1, cv2.LINE_AA)
         return bev
+
+
+def vehicle_footprints(objects) -> np.ndarray:
+    """``(N, 5)`` centre x, y, length, width, yaw of the placed vehicles (ego frame)."""
+    c, sz, yaw = objects.array("center", 3), objects.array("size", 3), objects.array("yaw")
+    ok = objects.of_class(VEHICLES) & np.isfinite(c[:, :2]).all(axis=1) & np.isfinite(sz[:, :2]).all(axis=1)
+    return np.column_stack((c[ok, :2], sz[ok, :2], np.nan_to_num(yaw[ok])))
 
 
 def bev_maps(camera: Camera, grid: BevGrid) -> tuple[np.ndarray, np.ndarray]:

@@ -774,27 +774,49 @@ def vanishing_point_from_lanes(fits: list[LaneFit], uv: np.ndarray, gx: np.ndarr
 
 @dataclass
 class TrackParams:
-    gate: float = 0.8  # m, lateral distance at x_ref to continue a track
+    gate: float = 1.0  # m, lateral distance at x_ref to continue a track (under half a lane)
     x_ref: float = 10.0
     alpha: float = 0.6  # weight of the new measurement in the smoothed coefficients
-    keep: int = 3  # frames a track survives without a measurement
-    min_hits: int = 1  # frames seen before a track is reported
+    keep: int = 8  # frames a reported track survives without a measurement (dashes, occlusions)
+    min_hits: int = 4  # measurements before a track is reported (fewer at the start of a sequence)
+    min_gap: float = 1.0  # m: reported lanes nearer than this over their shared range are one too many
+    per_side: int = 2  # reported lanes each side of the ego (0 = all)
 
 
-def track_lanes(tracks: list[dict], fits: list[LaneFit], next_id: int, tp: TrackParams) -> tuple[list[dict], int, list[dict]]:
-    """Associate this frame's fits with the tracks (greedy, nearest lateral offset at
-    ``x_ref``), smooth their coefficients, age missed tracks. Returns the new tracks, the
-    next free id, and the tracks to report (plain dicts: id, coeffs, ... see below)."""
-    def y_at(c):
-        return c[0] + c[1] * tp.x_ref + c[2] * tp.x_ref ** 2
+def move_lane(coeffs, x_start: float, x_end: float, dx: float, dyaw: float) -> tuple[np.ndarray, float, float]:
+    """A ground lane ``y = c0 + c1 x + c2 x²`` (over ``x_start..x_end``) in the ego frame
+    after the ego drove ``dx`` m along an arc turning ``dyaw`` rad (left positive)."""
+    c = np.asarray(coeffs, np.float64)
+    xs = np.linspace(x_start, max(x_end, x_start + 1.0), 24)
+    ys = c[0] + c[1] * xs + c[2] * xs * xs
+    t = np.array([dx * np.cos(dyaw / 2), dx * np.sin(dyaw / 2)])  # chord of the arc
+    cs, sn = np.cos(dyaw), np.sin(dyaw)
+    px, py = xs - t[0], ys - t[1]
+    x2, y2 = cs * px + sn * py, -sn * px + cs * py
+    return np.polyfit(x2, y2, 2)[::-1], float(x2[0]), float(x2[-1])
 
-    pairs = []
-    for ti, t in enumerate(tracks):
-        for fi, f in enumerate(fits):
-            d = abs(y_at(t["coeffs"]) - y_at(f.coeffs))
-            if d < tp.gate:
-                pairs.append((d, ti, fi))
-    pairs.sort()
+
+def _y_at(c, x: float) -> float:
+    return float(c[0] + c[1] * x + c[2] * x * x)
+
+
+def track_lanes(tracks: list[dict], fits: list[LaneFit], next_id: int, tp: TrackParams,
+                motion: tuple[float, float] | None = None, fresh: int = 0) -> tuple[list[dict], int, list[dict]]:
+    """One frame of the lane tracks' life. ``motion`` ``(dx, dyaw)`` carries the tracks into
+    this frame's ego frame; they are associated with this frame's fits (greedy, nearest
+    lateral offset at ``x_ref``) and smoothed. A track is born (gets an id, is reported)
+    after ``min_hits`` measurements, or fewer in the first frames of a sequence (``fresh``
+    frames came before this one), so a still image still has lanes; an unborn track dies
+    at its first miss, a born one after ``keep``. Reported lanes that come nearer than
+    ``min_gap`` to another (or cross it) give way to the better supported one; at most
+    ``per_side`` each side of the ego, the nearest of them ``ego_left``/``ego_right``.
+    Returns the tracks, the next free id and the tracks to report (plain dicts)."""
+    if motion is not None and (motion[0] or motion[1]):
+        tracks = [dict(t, **dict(zip(("coeffs", "x_start", "x_end"),
+                                     _moved(t, *motion)))) for t in tracks]
+    pairs = sorted((abs(_y_at(t["coeffs"], tp.x_ref) - _y_at(f.coeffs, tp.x_ref)), ti, fi)
+                   for ti, t in enumerate(tracks) for fi, f in enumerate(fits)
+                   if abs(_y_at(t["coeffs"], tp.x_ref) - _y_at(f.coeffs, tp.x_ref)) < tp.gate)
     t_used, f_used = set(), set()
     new_tracks: list[dict] = []
     for _, ti, fi in pairs:
@@ -805,19 +827,86 @@ def track_lanes(tracks: list[dict], fits: list[LaneFit], next_id: int, tp: Track
         t, f = tracks[ti], fits[fi]
         c = tp.alpha * np.asarray(f.coeffs) + (1 - tp.alpha) * np.asarray(t["coeffs"])
         new_tracks.append(track_from(f, t["id"], c, t["hits"] + 1, 0))
-    for fi, f in enumerate(fits):
-        if fi not in f_used:
-            new_tracks.append(track_from(f, next_id, np.asarray(f.coeffs), 1, 0))
-            next_id += 1
+    new_tracks += [track_from(f, None, np.asarray(f.coeffs), 1, 0) for fi, f in enumerate(fits) if fi not in f_used]
     for ti, t in enumerate(tracks):
-        if ti not in t_used and t["misses"] + 1 <= tp.keep:
+        if ti not in t_used and t["id"] is not None and t["misses"] + 1 <= tp.keep:
             new_tracks.append(dict(t, misses=t["misses"] + 1, confidence=t["confidence"] * 0.6))
-    new_tracks.sort(key=lambda t: -y_at(t["coeffs"]))
-    report = [t for t in new_tracks if t["hits"] >= tp.min_hits]
-    return new_tracks, next_id, report
+    need = min(tp.min_hits, fresh + 1)
+    for t in sorted(new_tracks, key=lambda t: -t["hits"]):
+        if t["id"] is None and t["hits"] >= need:
+            t["id"], next_id = next_id, next_id + 1
+    born = _tidy([t for t in new_tracks if t["id"] is not None], tp)
+    keep = {id(t) for t in born}
+    new_tracks = [t for t in new_tracks if t["id"] is None or id(t) in keep]
+    new_tracks.sort(key=lambda t: -_y_at(t["coeffs"], tp.x_ref))
+    return new_tracks, next_id, sorted(born, key=lambda t: -_y_at(t["coeffs"], tp.x_ref))
 
 
-def track_from(f: LaneFit, tid: int, coeffs: np.ndarray, hits: int, misses: int) -> dict:
-    return {"id": int(tid), "coeffs": [float(c) for c in coeffs], "x_start": float(f.x_start),
+def _moved(t: dict, dx: float, dyaw: float) -> tuple[list[float], float, float]:
+    c, x0, x1 = move_lane(t["coeffs"], t["x_start"], t["x_end"], dx, dyaw)
+    return [float(v) for v in c], x0, x1
+
+
+def _tidy(tracks: list[dict], tp: TrackParams) -> list[dict]:
+    """The born tracks that are reported: near pairs and crossings resolved for the better
+    supported track (measured this frame, more hits, more confidence), at most
+    ``per_side`` a side, ego sides marked."""
+    def rank(t):
+        return (t["misses"] == 0, t["hits"], t["confidence"])
+
+    out = sorted(tracks, key=lambda t: -_y_at(t["coeffs"], tp.x_ref))
+    changed = True
+    while changed:
+        changed = False
+        for a, b in zip(out, out[1:]):
+            lo, hi = max(a["x_start"], b["x_start"]), min(a["x_end"], b["x_end"])
+            xs = np.linspace(lo, hi, 20) if hi > lo else np.array([tp.x_ref])
+            gap = (np.asarray(a["coeffs"]) @ np.vstack((np.ones_like(xs), xs, xs * xs))
+                   - np.asarray(b["coeffs"]) @ np.vstack((np.ones_like(xs), xs, xs * xs)))
+            if gap.min() < tp.min_gap:  # a is left of b at x_ref: nearer than min_gap or crossing
+                out.remove(min(a, b, key=rank))
+                changed = True
+                break
+    left = [t for t in out if _y_at(t["coeffs"], tp.x_ref) > 0]
+    right = [t for t in out if _y_at(t["coeffs"], tp.x_ref) <= 0]
+    if tp.per_side > 0:
+        left, right = left[-tp.per_side:], right[:tp.per_side]
+    for t in left + right:
+        t["side"] = "other"
+    if left:
+        left[-1]["side"] = "ego_left"
+    if right:
+        right[0]["side"] = "ego_right"
+    return left + right
+
+
+def end_at_vehicles(lanes: list[dict], vehicles: np.ndarray, min_length: float = 3.0) -> list[dict]:
+    """Lanes (track dicts) ended before the first vehicle footprint they would run into:
+    a lane line does not run under a car (the paint beyond it is hidden, and what was read
+    there was the car). ``vehicles`` ``(N, 5)``: centre x, y, length, width, yaw (ego
+    frame); the middle half of each footprint counts, so a car placed a little off its
+    lane does not cut the lane beside it. A lane left shorter than ``min_length`` is not
+    reported."""
+    if not len(vehicles) or not lanes:
+        return lanes
+    out = []
+    cs, sn = np.cos(vehicles[:, 4]), np.sin(vehicles[:, 4])
+    for t in lanes:
+        xs = np.arange(t["x_start"], t["x_end"] + 0.1, 0.2)
+        ys = np.asarray(t["coeffs"]) @ np.vstack((np.ones_like(xs), xs, xs * xs))
+        dx, dy = xs[:, None] - vehicles[None, :, 0], ys[:, None] - vehicles[None, :, 1]
+        along, across = dx * cs + dy * sn, -dx * sn + dy * cs
+        inside = ((np.abs(along) <= vehicles[:, 2] / 4) & (np.abs(across) <= vehicles[:, 3] / 4)).any(axis=1)
+        if not inside.any():
+            out.append(t)
+            continue
+        x_end = float(xs[np.argmax(inside)]) - 0.2
+        if x_end - t["x_start"] >= min_length:
+            out.append(dict(t, x_end=x_end))
+    return out
+
+
+def track_from(f: LaneFit, tid: int | None, coeffs: np.ndarray, hits: int, misses: int) -> dict:
+    return {"id": None if tid is None else int(tid), "coeffs": [float(c) for c in coeffs], "x_start": float(f.x_start),
             "x_end": float(f.x_end), "color": f.color, "style": f.style, "side": f.side,
             "confidence": float(f.confidence), "hits": int(hits), "misses": int(misses)}

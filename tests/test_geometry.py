@@ -100,3 +100,14 @@ def test_invalid_inputs_raise(asym_intrinsics):
         Camera.mounted(asym_intrinsics, 1.5).pixel_to_ground(np.zeros((3, 3)))
     with pytest.raises(ValueError):
         StereoRig(Camera.mounted(asym_intrinsics, 1.5), baseline=0.0)
+
+
+def test_projection_refuses_points_where_the_distortion_folds_back():
+    # a lens like the Tesla front camera's: k3 = -3.6 turns the radial polynomial back
+    # near r = 0.56, so a point far outside the view would land inside the image
+    k = Intrinsics(1600.0, 1600.0, 640.0, 480.0, 1280, 960, (-0.37, 0.30, 0.0, 0.0, -3.6))
+    assert 0.5 < k.max_radius < 0.6
+    assert Intrinsics(1600.0, 1600.0, 640.0, 480.0, 1280, 960).max_radius == float("inf")
+    cam = Camera(k)
+    uv, ok = cam.project(np.array([[0.3, 0.2, 1.0], [0.9, 0.0, 1.0]]))
+    assert ok.tolist() == [True, False]

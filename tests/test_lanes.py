@@ -10,8 +10,10 @@ import cv2
 import numpy as np
 import pytest
 
+from twin.calib import Calibration
 from twin.errors import InputError
 from twin.geometry import Camera, Intrinsics
+from twin.stage import Context, FrameInput
 from twin.stages import lanes_geometry as lg
 from twin.stages.lanes import LaneConfig, Lanes
 
@@ -26,6 +28,12 @@ YELLOW = (20, 190, 235)  # BGR
 
 def camera(pitch=0.04, yaw=0.0, roll=0.0, height=1.4, intr=INTR) -> Camera:
     return Camera.mounted(intr, height, pitch=pitch, roll=roll, yaw=yaw)
+
+
+def context(img: np.ndarray, cam: Camera, index: int = 0, scene: dict | None = None, **kw) -> Context:
+    """A frame's stage context: the image, a calibration of ``cam``, 10 frames a second."""
+    frame = FrameInput(index, 0.1 * index, Calibration(cam), load_image=lambda: img)
+    return Context(frame, scene=scene or {}, **kw)
 
 
 def line(c0, c1=0.0, c2=0.0, color=WHITE, dashed=False, width=0.15, phase=0.0):
@@ -158,16 +166,11 @@ def test_mask_debug_and_lane_documents():
     img = render(cam, [line(1.8), line(-1.8, dashed=True)])
     saved = {}
 
-    class Ctx:
-        frame = type("F", (), {"image": img, "index": 0})()
-        calib = type("C", (), {"camera": cam})()
-        product = staticmethod(lambda name: None)  # no measured road plane: the calibrated one
+    def debug(name, image):
+        saved[name] = image() if callable(image) else image
 
-        @staticmethod
-        def debug(name, image):
-            saved[name] = image() if callable(image) else image
-
-    out = stage.process(Ctx)
+    # no measured road plane: the calibrated one
+    out = stage.process(context(img, cam, debug=debug))
     assert set(saved) == {"mask", "bev", "overlay"}
     assert saved["mask"].shape == (INTR.height, INTR.width)
     lanes = out["lanes"]
@@ -238,18 +241,11 @@ def test_state_round_trip():
     stage = Lanes()
     cam = camera()
     img = render(cam, [line(1.8), line(-1.8)])
-
-    class Ctx:
-        frame = type("F", (), {"image": img, "index": 0})()
-        calib = type("C", (), {"camera": cam})()
-        product = staticmethod(lambda name: None)
-        debug = staticmethod(lambda name, image: None)
-
-    stage.process(Ctx)
+    stage.process(context(img, cam))
     state = json.loads(json.dumps(stage.state_dict()))
     other = Lanes()
     other.load_state(state)
-    assert other.process(Ctx) == stage.process(Ctx)
+    assert other.process(context(img, cam, 1)) == stage.process(context(img, cam, 1))
 
 
 # --- configuration and the ONNX backend -------------------------------------------------------------

@@ -18,6 +18,7 @@ single point too and always return 2D arrays.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 
@@ -98,6 +99,21 @@ class Intrinsics:
     def distorted(self) -> bool:
         return any(abs(d) > 0 for d in self.dist)
 
+    @functools.cached_property
+    def max_radius(self) -> float:
+        """Largest normalised image radius ``|(x/z, y/z)|`` the radial distortion maps one
+        to one: beyond it the polynomial folds back and a point far outside the view would
+        land inside the image (inf without distortion)."""
+        d = list(self.dist) + [0.0] * (8 - len(self.dist))
+        k1, k2, _, _, k3, k4, k5, k6 = d[:8]
+        if not self.distorted:
+            return math.inf
+        r = np.linspace(0.0, 4.0, 4001)
+        r2 = r * r
+        rd = r * (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
+        falls = np.flatnonzero(np.diff(rd) <= 0)
+        return float(r[falls[0]]) if len(falls) else math.inf
+
     def scaled(self, s: float) -> "Intrinsics":
         """Intrinsics of the image resized by ``s`` (pixel centres kept consistent)."""
         return Intrinsics(
@@ -176,12 +192,14 @@ class Camera:
         return rays / np.linalg.norm(rays, axis=1, keepdims=True)
 
     def project(self, p_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Pixels ``(N, 2)`` of camera-frame points and a mask of those in front (z > 0)."""
+        """Pixels ``(N, 2)`` of camera-frame points and a mask of those in front (z > 0) and
+        within the radius the lens distortion maps one to one."""
         p = _points(p_cam, 3)
         valid = p[:, 2] > 1e-9
         z = np.where(valid, p[:, 2], 1.0)
         k = self.intrinsics
         if k.distorted:
+            valid &= np.hypot(p[:, 0] / z, p[:, 1] / z) < k.max_radius
             uv, _ = cv2.projectPoints(np.column_stack((p[:, :2] / z[:, None], np.ones(len(p)))),
                                       np.zeros(3), np.zeros(3), k.K, np.asarray(k.dist))
             uv = uv.reshape(-1, 2)
@@ -304,3 +322,14 @@ class StereoRig:
         x = (np.ravel(u) - k.cx) * z / k.fx
         y = (np.ravel(v) - k.cy) * z / k.fy
         return np.column_stack((x, y, z))
+
+
+def box_mask(shape: tuple[int, int], boxes: np.ndarray | None, s: float = 1.0) -> np.ndarray | None:
+    """uint8 mask of an image of ``shape``: 0 inside the ``boxes`` (scaled by ``s``), 255
+    elsewhere; None without boxes."""
+    if boxes is None or not len(boxes):
+        return None
+    mask = np.full(shape, 255, np.uint8)
+    for x1, y1, x2, y2 in np.round(np.asarray(boxes) * s).astype(int):
+        mask[max(y1, 0):max(y2 + 1, 0), max(x1, 0):max(x2 + 1, 0)] = 0
+    return mask

@@ -16,6 +16,7 @@ EVALUATIONS: dict[str, str] = {
     "motion": "twin.eval.motion",
     "ego": "twin.eval.ego",
     "lanes": "twin.eval.lanes",
+    "lane-stability": "twin.eval.lane_stability",
     "traffic-lights": "twin.eval.lights",
     "lights": "twin.eval.lights",
 }

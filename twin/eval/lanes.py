@@ -286,9 +286,109 @@ def _save(folder: Path, name: str, stage, image, cam, det) -> None:
 
 
 def run(args: argparse.Namespace) -> dict:
+    from twin.eval import lane_sets
+
+    root = Path(args.data_dir)
     if args.straight:
         return run_straight(args)
+    if lane_sets.tusimple_label_files(root):
+        return run_tusimple_official(args)
+    if (root / "lane3d").is_dir():
+        return run_openlane(args)
     return run_tusimple(args)
+
+
+def run_tusimple_official(args: argparse.Namespace) -> dict:
+    """The official TuSimple layout and metric (:mod:`twin.eval.lane_sets`)."""
+    import numpy as np
+
+    from twin.eval import lane_sets
+    from twin.sources import read_image
+
+    root = Path(args.data_dir)
+    frames = lane_sets.read_tusimple(root, lane_sets.tusimple_label_files(root))
+    if args.limit:
+        frames = frames[: args.limit]
+    stage = lane_stage(args.set, track=False)
+    save = Path(args.save) if args.save else None
+    vp_u = None if args.per_frame_yaw else dataset_vp_u([f.image for f in frames])
+    per, ms = [], []
+    for fr in frames:
+        image = read_image(fr.image)
+        t0 = time.perf_counter()
+        det, cam, vp = detect_with_refine(stage, image, args.fx, args.height, 0 if args.no_refine else args.refine, vp_u)
+        ms.append((time.perf_counter() - t0) * 1e3)
+        preds = [lane_u_at_rows(f.coeffs, cam, fr.rows, f.x_end) for f in det.fits]
+        preds = [np.where((u >= 0) & (u < image.shape[1]), u, np.nan) for u in preds]  # in the image only, as labelled
+        sc = lane_sets.tusimple_bench(preds, fr.lanes, fr.rows, 20.0 * image.shape[1] / 1280.0)
+        per.append(sc)
+        name = str(fr.image.relative_to(root))
+        print(json.dumps({"frame": name, "gt": sc["gt"], "pred": sc["pred"], "accuracy": round(sc["accuracy"], 4),
+                          "line_acc": [round(a, 3) for a in sc["line_acc"]],
+                          "lanes": [f"{f.side}:{f.color}:{f.style}:{f.coeffs[0]:+.2f}m" for f in det.fits]}))
+        if save is not None:
+            _save(save, name.replace("/", "_").rsplit(".", 1)[0], stage, image, cam, det)
+    n = max(len(per), 1)
+    return {"layout": "tusimple", "frames": len(per),
+            "accuracy": round(sum(p["accuracy"] for p in per) / n, 4),
+            "fp": round(sum(p["fp"] for p in per) / n, 4),
+            "fn": round(sum(p["fn"] for p in per) / n, 4),
+            "gt_lanes": int(sum(p["gt"] for p in per)), "pred_lanes": int(sum(p["pred"] for p in per)),
+            "ms_per_frame": round(float(np.mean(ms)) if ms else 0.0, 2)}
+
+
+def run_openlane(args: argparse.Namespace) -> dict:
+    """The OpenLane layout and its 3D metric (:mod:`twin.eval.lane_sets`)."""
+    import numpy as np
+
+    from twin.errors import InputError
+    from twin.eval import lane_sets
+    from twin.sources import read_image
+
+    root = Path(args.data_dir)
+    frames = lane_sets.openlane_frames(root)
+    if not frames:
+        raise InputError(f"{root / 'lane3d'} holds no OpenLane .json files")
+    if args.limit:
+        frames = frames[: args.limit]
+    stage = lane_stage(args.set, track=False)
+    save = Path(args.save) if args.save else None
+    tot = {"gt": 0, "pred": 0, "recalled": 0, "precise": 0}
+    errs: dict[str, list] = {"x_near": [], "x_far": [], "z_near": [], "z_far": []}
+    ms = []
+    for fr in frames:
+        image = read_image(fr.image)
+        cam = fr.camera(image.shape[1], image.shape[0])
+        t0 = time.perf_counter()
+        det = stage.detect(image, cam)
+        ms.append((time.perf_counter() - t0) * 1e3)
+        preds = [np.asarray(stage.lane_doc(lg_track(f))["points"], np.float64) for f in det.fits]
+        sc = lane_sets.openlane_bench(preds, fr.lanes)
+        for k in tot:
+            tot[k] += sc[k]
+        for k in errs:
+            errs[k] += sc[k]
+        name = str(fr.image.relative_to(root))
+        print(json.dumps({"frame": name, "gt": sc["gt"], "pred": sc["pred"], "recalled": sc["recalled"],
+                          "precise": sc["precise"],
+                          "lanes": [f"{f.side}:{f.color}:{f.style}:{f.coeffs[0]:+.2f}m" for f in det.fits]}))
+        if save is not None:
+            _save(save, name.replace("/", "_").rsplit(".", 1)[0], stage, image, cam, det)
+    rec = tot["recalled"] / tot["gt"] if tot["gt"] else 0.0
+    prec = tot["precise"] / tot["pred"] if tot["pred"] else 0.0
+    out = {"layout": "openlane", "frames": len(frames),
+           "f_score": round(2 * rec * prec / (rec + prec), 4) if rec + prec > 0 else 0.0,
+           "recall": round(rec, 4), "precision": round(prec, 4), "gt_lanes": tot["gt"], "pred_lanes": tot["pred"]}
+    for k, v in errs.items():
+        out[f"{k[0]}_err_{k[2:]}"] = round(float(np.mean(v)), 4) if v else None
+    out["ms_per_frame"] = round(float(np.mean(ms)) if ms else 0.0, 2)
+    return out
+
+
+def lg_track(f):
+    from twin.stages.lanes_geometry import track_from
+
+    return track_from(f, 0, f.coeffs, 1, 0)
 
 
 def run_tusimple(args: argparse.Namespace) -> dict:
