@@ -28,9 +28,10 @@ def main(argv: list[str] | None = None) -> int:
     import cv2
     import numpy as np
 
+    from twin.calib import Calibration
     from twin.eval.lanes import lane_stage, tusimple_camera
     from twin.sources import list_images, read_image
-    from twin.stage import Context
+    from twin.stage import Context, FrameInput
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("data_dir")
@@ -48,16 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     for st, im, cam in zip(stages, images, cams):  # build the per-camera tables
         st.detect(im, cam)
 
-    class _Frame:
-        def __init__(self, image, cam):
-            self.image = image
-            self.index = 0
-            self.calib = type("Calib", (), {"camera": cam})()
-
-    ctxs = []
-    for im, cam in zip(images, cams):
-        f = _Frame(im, cam)
-        ctxs.append(Context(frame=f))
+    ctxs = [Context(FrameInput(0, 0.0, Calibration(cam), load_image=lambda im=im: im)) for im, cam in zip(images, cams)]
 
     def timed(fn):
         wall, cpu = [], []
@@ -75,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     h, w = images[0].shape[:2]
     out = {
         "frames": len(images), "size": f"{w}x{h}", "repeat": args.repeat,
-        "scale": stages[0].config.scale, "cv2_threads": cv2.getNumThreads(),
+        "work_width": stages[0].config.work_width, "cv2_threads": cv2.getNumThreads(),
         "mask_ms_median": round(statistics.median(mw), 2),
         "detect_ms_median": round(statistics.median(dw), 2),
         "detect_ms_p90": round(float(np.percentile(dw, 90)), 2),

@@ -60,6 +60,7 @@ class LaneConfig(StageConfig):
     yellow_hue_min: float = option(15.0, 0, 180)  # OpenCV hue (0-180)
     yellow_hue_max: float = option(35.0, 0, 180)
     yellow_min_saturation: float = option(70.0, 0, 255)
+    dot_contrast: float = option(10.0, 0, 255)  # raised pavement markers: lightness above the rows around (0 = off)
     min_support: float = option(0.12, 0, 1)  # share of the visible range with paint
     max_per_side: int = option(2, 0)  # lines reported each side of the ego (0 = all)
     style_x_max: float = option(30.0, gt=0)  # paint/gap pattern read up to this distance, m
@@ -157,7 +158,8 @@ class Lanes(Stage):
             raise InputError(f"lanes: need 0 < x_min < x_max, got {c.x_min}, {c.x_max}")
         self.mask_params = lg.MaskParams(
             white_contrast=c.white_contrast, white_ratio=c.white_ratio,
-            yellow_hue=(c.yellow_hue_min, c.yellow_hue_max), yellow_min_saturation=c.yellow_min_saturation)
+            yellow_hue=(c.yellow_hue_min, c.yellow_hue_max), yellow_min_saturation=c.yellow_min_saturation,
+            dot_contrast=c.dot_contrast)
         self.fit_params = lg.FitParams(x_min=c.x_min, x_max=c.x_max, y_half=c.y_half,
                                        min_support=c.min_support)
         self.track_params = lg.TrackParams()

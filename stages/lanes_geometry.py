@@ -168,6 +168,7 @@ class MaskParams:
     yellow_contrast: float = 25.0  # saturation levels above both sides
     yellow_min_lightness: float = 60.0
     yellow_min_chroma: float = 35.0  # max - min of RGB (0-255): HLS saturation alone is unstable near white
+    dot_contrast: float = 10.0  # lightness above the rows around it for a raised marker (0 = not looked for)
 
 
 def _side_maps(region: RoadRegion) -> tuple:
@@ -223,9 +224,23 @@ def classical_mask(image: np.ndarray, region: RoadRegion, p: MaskParams,
         ok = yellow_pixels(sub, p) & (ds.ravel()[cand] > p.yellow_contrast)
         yellow.ravel()[cand[ok]] = True
     m = (white | yellow) & region.roi
-    m, pixels = continuity_filter(m, region.slope, return_pixels=True)
+    m = continuity_filter(m, region.slope)
+    if p.dot_contrast > 0:  # raised pavement markers: short, so the continuity test would drop them
+        m |= white & region.roi & _vertical_ridge(blur[..., 1], p.dot_contrast)
     mask[v0:] = m.view(np.uint8) * 255
-    return mask, hls, pixels
+    return mask, hls, np.nonzero(m)
+
+
+def _vertical_ridge(light: np.ndarray, contrast: float, step: int = 2) -> np.ndarray:
+    """Pixels brighter by ``contrast`` than the pixels ``step`` rows above and below: a
+    blob short along the image column (a raised pavement marker, a Botts' dot), which a
+    painted line running towards the horizon never is."""
+    L = light.astype(np.int16)
+    up = np.empty_like(L)
+    down = np.empty_like(L)
+    up[step:], up[:step] = L[:-step], L[:1]
+    down[:-step], down[-step:] = L[step:], L[-1:]
+    return (L - np.maximum(up, down)) > contrast
 
 
 def continuity_filter(m: np.ndarray, slope: np.ndarray, step: int = 2, return_pixels: bool = False):

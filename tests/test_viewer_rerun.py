@@ -13,8 +13,8 @@ import pytest
 
 from twin import palette
 from twin.viewer.rerun_view import RecordingWriter, blueprint, encode_image, record_run, write_recording
-from twin.viewer.run_folder import (MeshLibrary, RunFolder, dash_strips, ego_poses, indicator_lit, lane_strips,
-                                    read_glb, write_glb)
+from twin.viewer.run_folder import (MeshLibrary, RunFolder, dash_strips, ego_lane_surface, ego_poses, indicator_lit,
+                                    lane_strips, read_glb, road_surface, write_glb)
 from twin.viewer.screenshots import sample_run
 from twin.vocab import DASH_LENGTH, DASH_PERIOD
 
@@ -227,6 +227,35 @@ def test_encode_image(tmp_path):
     data, media = encode_image(png, "keep")  # lossless: the decoded pixels again, not the file's bytes
     assert media == "image/png" and (cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) == img).all()
     assert encode_image(png, "none") is None
+
+
+def _curve(c0: float, c2: float = 0.0, x0: float = 5.0, x1: float = 50.0, side: str = "other", i: int = 0):
+    from twin.schema import Lane
+
+    xs = np.linspace(x0, x1, 20)
+    return Lane(id=i, points=np.column_stack([xs, c0 + c2 * xs * xs, np.zeros_like(xs)]).tolist(),
+                side=side, confidence=1)
+
+
+def test_the_road_follows_its_lane_lines():
+    # a road curving left, three lines; the rightmost seen only to 20 m
+    lanes = [_curve(1.8, 1e-3, side="ego_left"), _curve(-1.8, 1e-3, side="ego_right", i=1),
+             _curve(-5.4, 1e-3, x1=20.0, i=2)]
+    v, f = road_surface(lanes, margin=0.0)
+    left, right = v[0::2], v[1::2]
+    assert left[-1, 0] == pytest.approx(50.0) and left[0, 0] == pytest.approx(-12.0)  # to the far end, behind the ego
+    far = left[:, 0] > 30.0
+    np.testing.assert_allclose(left[far, 1], 1.8 + 1e-3 * left[far, 0] ** 2, atol=0.05)  # curving with the lines
+    np.testing.assert_allclose(right[far, 1], left[far, 1] - 7.2, atol=0.2)  # the short line carried on at the width
+    assert f.max() < len(v)
+    v, _ = ego_lane_surface(lanes)
+    np.testing.assert_allclose(v[0::2, 1] - v[1::2, 1], 3.6, atol=0.05)
+    # one line alone: one lane wide on the ego's side of it
+    v, _ = road_surface([_curve(1.8)], margin=0.0)
+    assert (v[0::2, 1] > v[1::2, 1]).all() and v[1, 1] == pytest.approx(1.8 - 3.6, abs=0.05)
+    assert road_surface([]) is None and ego_lane_surface([_curve(5.0)]) is None
+    # lines that cross make no road between them
+    assert road_surface([_curve(1.0, 1e-3), _curve(2.0, -1e-3)]) is None
 
 
 def test_dashes_stay_on_the_road():

@@ -31,6 +31,7 @@ EGO_PATH = (90, 90, 100)
 # lane lines (twin.schema.LaneColor)
 LANE_COLORS: dict[str, RGB] = {"white": (245, 245, 245), "yellow": (250, 190, 20), "unknown": (150, 160, 170)}
 ROAD = (72, 74, 80)
+EGO_LANE = (58, 84, 128)  # the lane the ego drives in, drawn over the road
 GROUND = (120, 138, 112)
 
 # traffic-light lamp (twin.schema.LightState); "off" is the dark housing colour

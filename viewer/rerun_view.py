@@ -12,6 +12,7 @@ Entity tree (Z-up world = the ego frame of the first frame; timelines ``frame`` 
     world/ego/camera/image/objects          Boxes2D of the objects' pixel boxes
     world/ego/camera/image/{traffic_lights,signs,skeletons}
     world/ego/road                          road surface between the outer lane lines
+    world/ego/ego_lane                      the ego's lane (between ego_left and ego_right)
     world/ego/lanes                         LineStrips3D, lane colours, dashes cut out
     world/ego/objects/CLASS                 Boxes3D (yaw; label: class, track id, speed)
     world/ego/objects/CLASS/labels          the labels, shown above the boxes
@@ -57,9 +58,9 @@ from twin import palette
 from twin.errors import InputError
 
 from .run_folder import (FOLLOW_EYE, LABEL_LIFT, MESH_FOR_SIGN, MeshLibrary, Odometry, RunFolder, bind_address,
-                         check_port, fixture_placement, lamp_cubes, lamp_size, lane_strips, light_label,
-                         mat_to_quat_xyzw, mesh_for, object_label, object_placement, object_size, port_open,
-                         read_image, road_surface, server_port, sign_label, skeleton_segments, url_host,
+                         check_port, ego_lane_surface, fixture_placement, lamp_cubes, lamp_size, lane_strips,
+                         light_label, mat_to_quat_xyzw, mesh_for, object_label, object_placement, object_size,
+                         port_open, read_image, road_surface, server_port, sign_label, skeleton_segments, url_host,
                          velocity_arrow, yaw_quat_xyzw)
 
 APP_ID = "twin"
@@ -337,11 +338,11 @@ class RecordingWriter:
         if strips:
             self._row("world/ego/lanes", "LineStrips3D", style={"radii": [0.07]},
                       strips=strips, colors=np.array(cols, np.uint8))
-        road = road_surface(frame.lanes)
-        if road is not None:
-            v, f = road
-            self._row("world/ego/road", "Mesh3D", style={"albedo_factor": palette.rgba(palette.ROAD)},
-                      vertex_positions=v, triangle_indices=f)
+        for path, mesh, colour in (("world/ego/road", road_surface(frame.lanes), palette.ROAD),
+                                   ("world/ego/ego_lane", ego_lane_surface(frame.lanes), palette.EGO_LANE)):
+            if mesh is not None:
+                self._row(path, "Mesh3D", style={"albedo_factor": palette.rgba(colour)},
+                          vertex_positions=mesh[0], triangle_indices=mesh[1])
 
     def _objects(self, frame) -> None:
         f32 = np.float32

@@ -866,41 +866,81 @@ def ribbon(strip: np.ndarray, width: float, z: float = 0.02) -> tuple[np.ndarray
     return v.astype(np.float32), f.astype(np.uint32)
 
 
-def road_surface(lanes: list[Lane], margin: float = 0.6, z: float = 0.005,
-                 behind: float = 12.0) -> tuple[np.ndarray, np.ndarray] | None:
-    """The road between the leftmost and the rightmost lane line as a flat mesh. It is
-    carried on straight back to ``behind`` m behind the ego (lane lines are seen from a
-    few metres ahead only), so the ego does not float in front of the road."""
-    usable = [np.asarray(l.points, dtype=np.float64).reshape(-1, 3) for l in lanes if len(l.points) >= 2]
-    if len(usable) < 2:
+def _boundary(points: np.ndarray, xs: np.ndarray, lead: float = 4.0) -> np.ndarray:
+    """A lane line's y at ``xs``: along its points where seen, straight on backwards with
+    the heading of its first ``lead`` metres, NaN beyond its far end."""
+    p = points[np.argsort(points[:, 0], kind="stable")]
+    x, y = p[:, 0], p[:, 1]
+    out = np.interp(xs, x, y)
+    k = max(1, int(np.searchsorted(x, x[0] + lead)))
+    k = min(k, len(x) - 1)
+    slope = (y[k] - y[0]) / max(x[k] - x[0], 1e-6)
+    near = xs < x[0]
+    out[near] = y[0] + slope * (xs[near] - x[0])
+    out[xs > x[-1]] = np.nan
+    return out
+
+
+def lane_band(left: np.ndarray | None, right: np.ndarray | None, *, margin: float = 0.0, z: float = 0.005,
+              behind: float = 12.0, width: float = 3.6, n: int = 40) -> tuple[np.ndarray, np.ndarray] | None:
+    """A flat mesh between two lane lines (``(N, 3)`` ego-frame points, either may be
+    None), following both: where one ends the other carries on at the width last measured
+    between them; a missing side is ``width`` away from the other; ``behind`` metres
+    behind the ego along the first metres' heading (lines are seen from a few metres ahead
+    only, so the ego does not float in front of its road); widened by ``margin`` a side."""
+    have = [p for p in (left, right) if p is not None and len(p) >= 2]
+    if not have:
         return None
-    x0 = max(p[:, 0].min() for p in usable)
-    x1 = min(p[:, 0].max() for p in usable)
-    if x1 - x0 < 1.0:
+    x_far = max(float(p[:, 0].max()) for p in have)
+    if x_far <= -behind + 1.0:
         return None
-    xs = np.linspace(x0, x1, 24)
-    ys = []
-    for p in usable:
-        order = np.argsort(p[:, 0])
-        ys.append(np.interp(xs, p[order, 0], p[order, 1]))
-    ys = np.array(ys)
-    mean = ys.mean(axis=1)
-    left, right = ys[np.argmax(mean)] + margin, ys[np.argmin(mean)] - margin
-    if x0 > -behind:  # straight on backwards, with the slope of the first metres
-        k = min(len(xs) - 1, 3)
-        dl = (left[k] - left[0]) / (xs[k] - xs[0])
-        dr = (right[k] - right[0]) / (xs[k] - xs[0])
-        xb = np.linspace(-behind, x0, 4)[:-1]
-        left = np.concatenate([left[0] + dl * (xb - x0), left])
-        right = np.concatenate([right[0] + dr * (xb - x0), right])
-        xs = np.concatenate([xb, xs])
-    n = len(xs)
+    xs = np.linspace(-behind, x_far, n)
+    yl = _boundary(left, xs) if left is not None and len(left) >= 2 else np.full(n, np.nan)
+    yr = _boundary(right, xs) if right is not None and len(right) >= 2 else np.full(n, np.nan)
+    both = np.isfinite(yl) & np.isfinite(yr)
+    if both.any():
+        w = float(yl[both][-1] - yr[both][-1])
+        if w <= 0.5:  # crossing or merging lines make no road between them
+            return None
+    else:
+        w = width
+    yl = np.where(np.isfinite(yl), yl, yr + w)
+    yr = np.where(np.isfinite(yr), yr, yl - w)
     v = np.empty((2 * n, 3))
-    v[0::2] = np.column_stack([xs, left, np.full(n, z)])
-    v[1::2] = np.column_stack([xs, right, np.full(n, z)])
+    v[0::2] = np.column_stack([xs, yl + margin, np.full(n, z)])
+    v[1::2] = np.column_stack([xs, yr - margin, np.full(n, z)])
     i = np.arange(n - 1) * 2
     f = np.concatenate([np.column_stack([i, i + 1, i + 2]), np.column_stack([i + 1, i + 3, i + 2])])
     return v.astype(np.float32), f.astype(np.uint32)
+
+
+def _points(lane: Lane) -> np.ndarray:
+    return np.asarray(lane.points, dtype=np.float64).reshape(-1, 3)
+
+
+def road_surface(lanes: list[Lane], margin: float = 0.6, z: float = 0.005,
+                 behind: float = 12.0) -> tuple[np.ndarray, np.ndarray] | None:
+    """The road between its leftmost and rightmost lane lines (``margin`` beyond), following
+    them over their whole range (:func:`lane_band`); one line alone bounds a road one lane
+    wide on the ego's side of it."""
+    usable = [_points(lane) for lane in lanes if len(lane.points) >= 2]
+    if not usable:
+        return None
+    at = [float(np.interp(8.0, p[np.argsort(p[:, 0]), 0], p[np.argsort(p[:, 0]), 1])) for p in usable]
+    left, right = usable[int(np.argmax(at))], usable[int(np.argmin(at))]
+    if len(usable) == 1:
+        left, right = (left, None) if at[0] > 0 else (None, right)
+    return lane_band(left, right, margin=margin, z=z, behind=behind)
+
+
+def ego_lane_surface(lanes: list[Lane], z: float = 0.01,
+                     behind: float = 12.0) -> tuple[np.ndarray, np.ndarray] | None:
+    """The ego's lane: between the ``ego_left`` and ``ego_right`` lines (one of them and a
+    lane width where only one is seen)."""
+    side = {lane.side: _points(lane) for lane in lanes if lane.side in ("ego_left", "ego_right") and len(lane.points) >= 2}
+    if not side:
+        return None
+    return lane_band(side.get("ego_left"), side.get("ego_right"), z=z, behind=behind)
 
 
 # pedestrians ---------------------------------------------------------------------------

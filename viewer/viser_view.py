@@ -31,10 +31,10 @@ from twin import palette
 from twin.vocab import MOTOR_VEHICLES
 
 from .run_folder import (FOLLOW_EYE, LABEL_LIFT, LAMP_SLOTS, MESH_FOR_CLASS, MESH_FOR_SIGN, EgoPose, MeshLibrary,
-                         RunFolder, bind_address, check_port, ego_poses, fixture_placement, lamp_offsets, lamp_size,
-                         lamps_lit, lane_strips, light_label, mat_to_quat_xyzw, object_info, object_label,
-                         object_size, read_image, ribbon, road_surface, server_port, sign_label, skeleton_segments,
-                         url_host, velocity_arrow, yaw_quat_wxyz)
+                         RunFolder, bind_address, check_port, ego_lane_surface, ego_poses, fixture_placement,
+                         lamp_offsets, lamp_size, lamps_lit, lane_strips, light_label, mat_to_quat_xyzw, object_info,
+                         object_label, object_size, read_image, ribbon, road_surface, server_port, sign_label,
+                         skeleton_segments, url_host, velocity_arrow, yaw_quat_wxyz)
 
 LAYERS = ("road & lanes", "objects", "labels", "velocity", "lamps", "traffic lights", "signs", "skeletons",
           "point clouds", "camera image")
@@ -394,13 +394,17 @@ class ViserTwin:
         for lane in frame.lanes:
             by_color.setdefault(lane.color, []).extend(lane_strips(lane, pose.odometer))
         self._mesh_batch("lanes", "lanes", by_color)
-        road = road_surface(frame.lanes)
-        v, f = road if road is not None else (np.zeros((3, 3), np.float32), np.array([[0, 1, 2]], np.uint32))
-        node = self._batched.get("road")
+        self._surface("road", "/ego/road/surface", road_surface(frame.lanes), palette.ROAD)
+        self._surface("ego_lane", "/ego/road/ego_lane", ego_lane_surface(frame.lanes), palette.EGO_LANE)
+
+    def _surface(self, key: str, path: str, mesh, colour) -> None:
+        """A flat road mesh, its vertices sent only when they changed (an empty triangle
+        where there is none this frame)."""
+        v, f = mesh if mesh is not None else (np.zeros((3, 3), np.float32), np.array([[0, 1, 2]], np.uint32))
+        node = self._batched.get(key)
         if node is None:
-            self._batched["road"] = _Node(self.scene.add_mesh_simple(
-                "/ego/road/surface", v, f, color=palette.ROAD, side="double", cast_shadow=False,
-                receive_shadow=True), {"v": v})
+            self._batched[key] = _Node(self.scene.add_mesh_simple(
+                path, v, f, color=colour, side="double", cast_shadow=False, receive_shadow=True), {"v": v})
             self.updates += 1
         elif not (node.sent["v"].shape == v.shape and np.allclose(node.sent["v"], v, atol=1e-3)):
             node.handle.vertices = v

@@ -66,6 +66,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--limit", type=int, help="evaluate only the first N frames")
     p.add_argument("--save", help="write mask / bev / overlay images of every frame to this folder")
     p.add_argument("--set", action="append", default=[], metavar="OPTION=VALUE", help="lane stage option")
+    p.add_argument("--no-boxes", action="store_true", help="do not run the bundled detector: the lane stage then "
+                                                           "reads paint inside vehicles too (as with no detect stage)")
 
 
 def lane_stage(sets: list[str], **fixed):
@@ -86,6 +88,17 @@ def lane_stage(sets: list[str], **fixed):
     for k, v in fixed.items():
         setattr(cfg, k, v)
     return Lanes(cfg)
+
+
+def object_boxes(args: argparse.Namespace):
+    """``boxes(image) -> (N, 4)`` x1 y1 x2 y2 of the bundled detector's objects, which the
+    lane stage keeps out of its evidence as in a run; None-returning with ``--no-boxes``."""
+    if args.no_boxes:
+        return lambda image: None
+    from twin.stages.detect import Detect, DetectConfig
+
+    det = Detect(DetectConfig())
+    return lambda image: det.detect(image).xyxy
 
 
 def _find(folder: Path, stem: str) -> Path | None:
@@ -229,7 +242,7 @@ def tusimple_camera(image, fx_1280: float, height: float, vp=None):
 
 
 def detect_with_refine(stage, image, fx_1280: float, height: float, refine: int = 1,
-                       vp_u: float | None = None):
+                       vp_u: float | None = None, boxes=None):
     """Lanes of one uncalibrated frame: camera from the segments' VP, then ``refine`` times
     with the VP of the image lines of the lanes found with the previous camera. With
     ``vp_u`` (the data set's forward column, i.e. its camera yaw) only the row is taken
@@ -242,7 +255,7 @@ def detect_with_refine(stage, image, fx_1280: float, height: float, refine: int 
         return None if vp is None else (np.array([vp_u, vp[1]]) if vp_u is not None else np.asarray(vp))
 
     cam, vp = tusimple_camera(image, fx_1280, height, with_u(vanishing_point(image)))
-    det = stage.detect(image, cam)
+    det = stage.detect(image, cam, boxes)
     for _ in range(refine):
         s = det.region.scale
         rr, cc = det.pixels
@@ -251,7 +264,7 @@ def detect_with_refine(stage, image, fx_1280: float, height: float, refine: int 
         if vp2 is None or np.hypot(*(np.asarray(vp2) - vp)) > 0.06 * image.shape[1]:
             break
         cam, vp = tusimple_camera(image, fx_1280, height, vp2)
-        det = stage.detect(image, cam)
+        det = stage.detect(image, cam, boxes)
     return det, cam, vp
 
 
@@ -310,13 +323,16 @@ def run_tusimple_official(args: argparse.Namespace) -> dict:
     if args.limit:
         frames = frames[: args.limit]
     stage = lane_stage(args.set, track=False)
+    boxes = object_boxes(args)
     save = Path(args.save) if args.save else None
     vp_u = None if args.per_frame_yaw else dataset_vp_u([f.image for f in frames])
     per, ms = [], []
     for fr in frames:
         image = read_image(fr.image)
+        hidden = boxes(image)
         t0 = time.perf_counter()
-        det, cam, vp = detect_with_refine(stage, image, args.fx, args.height, 0 if args.no_refine else args.refine, vp_u)
+        det, cam, vp = detect_with_refine(stage, image, args.fx, args.height, 0 if args.no_refine else args.refine, vp_u,
+                                          hidden)
         ms.append((time.perf_counter() - t0) * 1e3)
         preds = [lane_u_at_rows(f.coeffs, cam, fr.rows, f.x_end) for f in det.fits]
         preds = [np.where((u >= 0) & (u < image.shape[1]), u, np.nan) for u in preds]  # in the image only, as labelled
@@ -352,6 +368,7 @@ def run_openlane(args: argparse.Namespace) -> dict:
     if args.limit:
         frames = frames[: args.limit]
     stage = lane_stage(args.set, track=False)
+    boxes = object_boxes(args)
     save = Path(args.save) if args.save else None
     tot = {"gt": 0, "pred": 0, "recalled": 0, "precise": 0}
     errs: dict[str, list] = {"x_near": [], "x_far": [], "z_near": [], "z_far": []}
@@ -359,8 +376,9 @@ def run_openlane(args: argparse.Namespace) -> dict:
     for fr in frames:
         image = read_image(fr.image)
         cam = fr.camera(image.shape[1], image.shape[0])
+        hidden = boxes(image)
         t0 = time.perf_counter()
-        det = stage.detect(image, cam)
+        det = stage.detect(image, cam, hidden)
         ms.append((time.perf_counter() - t0) * 1e3)
         preds = [np.asarray(stage.lane_doc(lg_track(f))["points"], np.float64) for f in det.fits]
         sc = lane_sets.openlane_bench(preds, fr.lanes)
@@ -407,6 +425,7 @@ def run_tusimple(args: argparse.Namespace) -> dict:
     if args.limit:
         images = images[: args.limit]
     stage = lane_stage(args.set, track=False)
+    boxes = object_boxes(args)
     save = Path(args.save) if args.save else None
     vp_u = None if args.per_frame_yaw else dataset_vp_u(images)
     per, ms = [], []
@@ -420,8 +439,10 @@ def run_tusimple(args: argparse.Namespace) -> dict:
         inst = cv2.imread(str(inst_path), cv2.IMREAD_GRAYSCALE)
         if inst is None or inst.shape != image.shape[:2]:
             raise InputError(f"{inst_path}: unreadable or not the size of {path.name}")
+        hidden = boxes(image)
         t0 = time.perf_counter()
-        det, cam, vp = detect_with_refine(stage, image, args.fx, args.height, 0 if args.no_refine else args.refine, vp_u)
+        det, cam, vp = detect_with_refine(stage, image, args.fx, args.height, 0 if args.no_refine else args.refine, vp_u,
+                                          hidden)
         ms.append((time.perf_counter() - t0) * 1e3)
         gts = gt_lanes(inst)
         preds = [lambda v, f=f: lane_u_at_rows(f.coeffs, cam, v, f.x_end) for f in det.fits]
