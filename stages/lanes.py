@@ -200,22 +200,14 @@ class Lanes(Stage):
         """Working-scale lane mask (uint8 0/255), the HLS rows of the road region and the
         mask pixels ``(rows, cols)`` counted from the region's first row; no pixel lies
         inside ``boxes`` (``(N, 4)`` x1 y1 x2 y2, full-resolution pixels)."""
-        mask, hls, (rr, cc) = self._mask(image, camera)
-        outside = box_mask(mask.shape, boxes, self._region.scale)
-        if outside is not None:
-            v0 = self._region.v0
-            keep = outside[rr + v0, cc] > 0
-            mask[rr[~keep] + v0, cc[~keep]] = 0
-            rr, cc = rr[keep], cc[keep]
-        return mask, hls, (rr, cc)
-
-    def _mask(self, image: np.ndarray, camera: Camera) -> tuple[np.ndarray, np.ndarray, tuple]:
         region = self.region(camera)
         k = camera.intrinsics
         if image.shape[:2] != (k.height, k.width):
             raise InputError(f"lanes: image is {image.shape[1]}x{image.shape[0]} but the camera is {k.width}x{k.height}")
+        outside = box_mask(region.shape, boxes, region.scale)
+        hidden = None if outside is None else outside[region.v0:] == 0
         if self.config.backend == "classical":
-            return lg.classical_mask(image, region, self.mask_params, self._cache)
+            return lg.classical_mask(image, region, self.mask_params, self._cache, hidden)
         if self._model is None:
             if not self.config.onnx_model:
                 raise InputError("lanes: backend 'onnx' needs onnx_model=PATH")
@@ -226,27 +218,43 @@ class Lanes(Stage):
         mask = np.zeros((H, W), np.uint8)
         v0 = region.v0
         m = (prob[v0:] >= self.config.onnx_threshold) & region.roi
+        if hidden is not None:
+            m &= ~hidden
         mask[v0:] = m.astype(np.uint8) * 255
         small = cv2.resize(image, (W, H), interpolation=cv2.INTER_AREA)[v0:]
         return mask, cv2.cvtColor(small, cv2.COLOR_BGR2HLS), np.nonzero(m)
 
-    def detect(self, image: np.ndarray, camera: Camera, boxes: np.ndarray | None = None) -> Detection:
-        """Mask and fitted lanes of one frame, with colour, style, double lines and sides;
-        ``boxes`` (object boxes, full-resolution pixels) hide the road."""
+    def detect(self, image: np.ndarray, camera: Camera, boxes: np.ndarray | None = None,
+               ground: Camera | None = None) -> Detection:
+        """Mask and fitted lanes of one frame, with colour, style, double lines and sides.
+        ``camera`` is the calibrated one: the per-pixel tables are built once for it;
+        ``ground``, the frame's camera on the measured road plane (default ``camera``),
+        places the paint on the ground; ``boxes`` (object boxes, full-resolution pixels)
+        hide the road."""
         region = self.region(camera)
         mask, hls, (rr, cc) = self.lane_mask(image, camera, boxes)
         flat = rr * region.gx.shape[1] + cc
-        gx = region.gx.ravel()[flat].astype(np.float64)
-        gy = region.gy.ravel()[flat].astype(np.float64)
+        if ground is None or (ground.intrinsics == camera.intrinsics
+                              and np.array_equal(ground.T_ego_cam, camera.T_ego_cam)):
+            ground = camera
+            gx = region.gx.ravel()[flat].astype(np.float64)
+            gy = region.gy.ravel()[flat].astype(np.float64)
+        else:  # only the paint's pixels meet the measured plane: no tables rebuilt per frame
+            s = region.scale
+            uv = np.column_stack(((cc + 0.5) / s - 0.5, (rr + region.v0 + 0.5) / s - 0.5))
+            pts, ok = ground.pixel_to_ground(uv)
+            rr, cc, flat, pts = rr[ok], cc[ok], flat[ok], pts[ok]
+            gx, gy = pts[:, 0], pts[:, 1]
         fits = lg.fit_lanes(gx, gy, self.fit_params, region.footprint, region.dx_row.ravel()[flat].astype(np.float64))
-        fits = self._describe(fits, gx, gy, rr, hls.reshape(-1, 3)[flat], camera)
+        fits = self._describe(fits, rr, hls.reshape(-1, 3)[flat], ground)
         return Detection(mask=mask, fits=fits, region=region, points=(gx, gy), pixels=(rr + region.v0, cc))
 
-    def _describe(self, fits: list[lg.LaneFit], gx, gy, rows, hls_px, camera: Camera) -> list[lg.LaneFit]:
+    def _describe(self, fits: list[lg.LaneFit], rows, hls_px, camera: Camera) -> list[lg.LaneFit]:
         """Colour, style, double lines, confidence; then the nearest lines per side and the
-        ego sides. ``rows`` are the working-scale image rows of the mask pixels."""
+        ego sides. ``rows`` are the working-scale table rows of the mask pixels, ``camera``
+        the one whose ground the fits lie on."""
         c = self.config
-        region = self.region(camera)
+        region = self._region
         for f in fits:
             idx = f.index
             f.color = lg.lane_color(hls_px[idx], self.mask_params)
@@ -288,7 +296,7 @@ class Lanes(Stage):
         camera = ground.camera if ground is not None else ctx.calib.camera
         image = ctx.frame.image
         objects = ctx.objects
-        det = self.detect(image, camera, objects.xyxy[objects.has("box")])
+        det = self.detect(image, ctx.calib.camera, objects.xyxy[objects.has("box")], camera)
         if self.config.track:
             motion = self._motion(ctx)
             self.tracks, self.next_id, report = lg.track_lanes(self.tracks, det.fits, self.next_id, self.track_params,

@@ -184,10 +184,11 @@ def _side_maps(region: RoadRegion) -> tuple:
 
 
 def classical_mask(image: np.ndarray, region: RoadRegion, p: MaskParams,
-                   cache: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
+                   cache: dict | None = None, hidden: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Lane-pixel mask (uint8 0/255, working scale, full frame), the HLS image of the
     region rows (``(H - v0, W, 3)`` uint8) of a BGR ``image``, and the mask pixels
-    ``(rows, cols)`` in those table rows."""
+    ``(rows, cols)`` in those table rows. ``hidden`` (bool, the table rows' shape) marks
+    pixels covered by objects, which are never paint."""
     H, W = region.shape
     v0 = region.v0
     mask = np.zeros((H, W), np.uint8)
@@ -223,10 +224,11 @@ def classical_mask(image: np.ndarray, region: RoadRegion, p: MaskParams,
         sub = hls.reshape(-1, 3)[cand]
         ok = yellow_pixels(sub, p) & (ds.ravel()[cand] > p.yellow_contrast)
         yellow.ravel()[cand[ok]] = True
-    m = (white | yellow) & region.roi
-    m = continuity_filter(m, region.slope)
+    m = continuity_filter((white | yellow) & region.roi, region.slope)
     if p.dot_contrast > 0:  # raised pavement markers: short, so the continuity test would drop them
         m |= white & region.roi & _vertical_ridge(blur[..., 1], p.dot_contrast)
+    if hidden is not None:
+        m &= ~hidden
     mask[v0:] = m.view(np.uint8) * 255
     return mask, hls, np.nonzero(m)
 

@@ -107,3 +107,19 @@ def test_the_stage_takes_the_motion_from_the_scene_ego():
     assert stage._motion(context(img, cam, 3, scene={"ego": {"speed": 10.0, "yaw_rate": 0.2}})) == \
         pytest.approx((1.0, 0.02))
     assert stage._motion(context(img, cam, 3, scene={})) is None
+
+
+def test_the_measured_road_plane_places_the_paint_without_new_tables():
+    # the road seen 0.6 degrees steeper than calibrated: the lanes come out where they
+    # are on that plane, and the per-pixel tables stay those of the calibrated camera
+    cam, tilted = camera(pitch=0.04), camera(pitch=0.05)
+    img = render(tilted, [line(1.8), line(-1.8)])
+    stage = Lanes(LaneConfig(track=False))
+    stage.detect(img, cam)
+    key = stage._region_key
+    det = stage.detect(img, cam, ground=tilted)
+    assert stage._region_key == key
+    assert [round(f.coeffs[0], 1) for f in det.fits] == [1.8, -1.8]
+    assert all(abs(f.coeffs[1]) < 0.01 for f in det.fits)  # parallel on the right plane
+    flat = stage.detect(img, cam)  # on the calibrated plane the lines splay
+    assert max(abs(f.coeffs[1]) for f in flat.fits) > 0.01
