@@ -64,6 +64,7 @@ class LaneConfig(StageConfig):
     min_support: float = option(0.12, 0, 1)  # share of the visible range with paint
     max_per_side: int = option(2, 0)  # lines reported each side of the ego (0 = all)
     style_x_max: float = option(30.0, gt=0)  # paint/gap pattern read up to this distance, m
+    memory: int = option(2, 0)  # earlier frames whose paint, carried by the ego motion, joins the fit (0 = none)
     track: bool = True  # keep ids and smooth lanes across frames
 
 
@@ -172,7 +173,8 @@ class Lanes(Stage):
 
     # -- state ----------------------------------------------------------------------------
     def state_dict(self) -> dict:
-        return {"tracks": self.tracks, "next_id": self.next_id, "frames": self.frames, "time": self.time}
+        return {"tracks": self.tracks, "next_id": self.next_id, "frames": self.frames, "time": self.time,
+                "paint": self.paint}
 
     def load_state(self, state: Any) -> None:
         state = state or {}
@@ -180,6 +182,8 @@ class Lanes(Stage):
         self.next_id: int = int(state.get("next_id", 0))
         self.frames: int = int(state.get("frames", 0))  # frames of this sequence so far
         self.time: float | None = state.get("time")  # timestamp of the last frame
+        # the paint of the last ``memory`` frames in the last frame's ego frame (lg.pack_paint cells), newest last
+        self.paint: list[np.ndarray] = [np.asarray(a, np.int32).reshape(3, -1) for a in state.get("paint", [])]
 
     # -- detection (no memory) -------------------------------------------------------------
     def region(self, camera: Camera) -> lg.RoadRegion:
@@ -225,12 +229,15 @@ class Lanes(Stage):
         return mask, cv2.cvtColor(small, cv2.COLOR_BGR2HLS), np.nonzero(m)
 
     def detect(self, image: np.ndarray, camera: Camera, boxes: np.ndarray | None = None,
-               ground: Camera | None = None) -> Detection:
+               ground: Camera | None = None, carried: np.ndarray | None = None) -> Detection:
         """Mask and fitted lanes of one frame, with colour, style, double lines and sides.
         ``camera`` is the calibrated one: the per-pixel tables are built once for it;
         ``ground``, the frame's camera on the measured road plane (default ``camera``),
         places the paint on the ground; ``boxes`` (object boxes, full-resolution pixels)
-        hide the road."""
+        hide the road; ``carried`` ``(3, N)`` (ground x, y, row length) is earlier frames'
+        paint in this frame's ego frame: it joins the fit (a dash seen a frame ago fills
+        this frame's gap), colour and style come from this frame's pixels only, and a lane
+        without any of them is left to the tracks."""
         region = self.region(camera)
         mask, hls, (rr, cc) = self.lane_mask(image, camera, boxes)
         flat = rr * region.gx.shape[1] + cc
@@ -245,8 +252,18 @@ class Lanes(Stage):
             pts, ok = ground.pixel_to_ground(uv)
             rr, cc, flat, pts = rr[ok], cc[ok], flat[ok], pts[ok]
             gx, gy = pts[:, 0], pts[:, 1]
-        fits = lg.fit_lanes(gx, gy, self.fit_params, region.footprint, region.dx_row.ravel()[flat].astype(np.float64))
+        row_len = region.dx_row.ravel()[flat].astype(np.float64)
+        n = len(gx)
+        if carried is not None and carried.shape[1]:
+            fits = lg.fit_lanes(np.concatenate((gx, carried[0])), np.concatenate((gy, carried[1])), self.fit_params,
+                                region.footprint, np.concatenate((row_len, carried[2])))
+            for f in fits:
+                f.index = f.index[f.index < n]
+            fits = [f for f in fits if len(f.index) >= 5]
+        else:
+            fits = lg.fit_lanes(gx, gy, self.fit_params, region.footprint, row_len)
         fits = self._describe(fits, rr, hls.reshape(-1, 3)[flat], ground)
+        self._last_paint = lg.pack_paint(gx, gy, row_len)
         return Detection(mask=mask, fits=fits, region=region, points=(gx, gy), pixels=(rr + region.v0, cc))
 
     def _describe(self, fits: list[lg.LaneFit], rows, hls_px, camera: Camera) -> list[lg.LaneFit]:
@@ -296,14 +313,19 @@ class Lanes(Stage):
         camera = ground.camera if ground is not None else ctx.calib.camera
         image = ctx.frame.image
         objects = ctx.objects
-        det = self.detect(image, ctx.calib.camera, objects.xyxy[objects.has("box")], camera)
+        boxes = objects.xyxy[objects.has("box")]
         if self.config.track:
             motion = self._motion(ctx)
+            carried = self._carry(motion)
+            det = self.detect(image, ctx.calib.camera, boxes, camera, carried)
             self.tracks, self.next_id, report = lg.track_lanes(self.tracks, det.fits, self.next_id, self.track_params,
                                                                motion, self.frames)
+            if self.config.memory:
+                self.paint = (self.paint + [self._last_paint])[-self.config.memory:]
             self.frames += 1
             self.time = ctx.frame.timestamp
         else:
+            det = self.detect(image, ctx.calib.camera, boxes, camera)
             report = [lg.track_from(f, i, f.coeffs, 1, 0) for i, f in enumerate(det.fits)]
         report = lg.end_at_vehicles(report, vehicle_footprints(objects))
         lanes = [self.lane_doc(t) for t in report]
@@ -324,6 +346,22 @@ class Lanes(Stage):
         if not 0 < dt < 1.0:
             return None
         return float(ego["speed"]) * dt, float(ego.get("yaw_rate") or 0.0) * dt
+
+    def _carry(self, motion: tuple[float, float] | None) -> np.ndarray | None:
+        """The kept paint moved into this frame's ego frame (``(3, N)``), None without any
+        or without the motion to carry it (then it is dropped)."""
+        if motion is None or not self.paint:
+            self.paint = []
+            return None
+        dx, dyaw = motion
+        moved = []
+        for cells in self.paint:
+            x, y, rl = lg.unpack_paint(cells)
+            x2, y2 = lg.move_points(x, y, dx, dyaw)
+            keep = x2 >= self.config.x_min
+            moved.append(lg.pack_paint(x2[keep], y2[keep], rl[keep]))
+        self.paint = moved
+        return np.hstack([lg.unpack_paint(c) for c in moved])
 
     def lane_doc(self, t: dict) -> dict:
         c = np.asarray(t["coeffs"], np.float64)

@@ -800,16 +800,42 @@ class TrackParams:
     per_side: int = 2  # reported lanes each side of the ego (0 = all)
 
 
+def move_points(x: np.ndarray, y: np.ndarray, dx: float, dyaw: float) -> tuple[np.ndarray, np.ndarray]:
+    """Ground points of the last ego frame in this one, after the ego drove ``dx`` m along
+    an arc turning ``dyaw`` rad (left positive)."""
+    tx, ty = dx * np.cos(dyaw / 2), dx * np.sin(dyaw / 2)  # chord of the arc
+    cs, sn = np.cos(dyaw), np.sin(dyaw)
+    px, py = x - tx, y - ty
+    return cs * px + sn * py, -sn * px + cs * py
+
+
+PAINT_CELL = (0.25, 0.05, 0.01)  # m: x, y and row-length steps of the paint a track keeps
+
+
+def pack_paint(x: np.ndarray, y: np.ndarray, row_len: np.ndarray) -> np.ndarray:
+    """Ground paint points as int32 ``(3, N)`` cell indices (:data:`PAINT_CELL`), one per
+    occupied cell (its longest row kept): compact enough to checkpoint every frame, and
+    as fine as the fit's own cells."""
+    q = np.round(np.vstack((x, y, row_len)) / np.array(PAINT_CELL)[:, None]).astype(np.int64)
+    if not q.shape[1]:
+        return q.astype(np.int32)
+    order = np.lexsort((-q[2], q[1], q[0]))
+    q = q[:, order]
+    first = np.concatenate(([True], (np.diff(q[0]) != 0) | (np.diff(q[1]) != 0)))
+    return q[:, first].astype(np.int32)
+
+
+def unpack_paint(cells: np.ndarray) -> np.ndarray:
+    """``(3, N)`` float64 x, y, row length of :func:`pack_paint` cells."""
+    return np.asarray(cells, np.float64).reshape(3, -1) * np.array(PAINT_CELL)[:, None]
+
+
 def move_lane(coeffs, x_start: float, x_end: float, dx: float, dyaw: float) -> tuple[np.ndarray, float, float]:
-    """A ground lane ``y = c0 + c1 x + c2 x²`` (over ``x_start..x_end``) in the ego frame
-    after the ego drove ``dx`` m along an arc turning ``dyaw`` rad (left positive)."""
+    """A ground lane ``y = c0 + c1 x + c2 x²`` (over ``x_start..x_end``) after the ego
+    moved (:func:`move_points`)."""
     c = np.asarray(coeffs, np.float64)
     xs = np.linspace(x_start, max(x_end, x_start + 1.0), 24)
-    ys = c[0] + c[1] * xs + c[2] * xs * xs
-    t = np.array([dx * np.cos(dyaw / 2), dx * np.sin(dyaw / 2)])  # chord of the arc
-    cs, sn = np.cos(dyaw), np.sin(dyaw)
-    px, py = xs - t[0], ys - t[1]
-    x2, y2 = cs * px + sn * py, -sn * px + cs * py
+    x2, y2 = move_points(xs, c[0] + c[1] * xs + c[2] * xs * xs, dx, dyaw)
     return np.polyfit(x2, y2, 2)[::-1], float(x2[0]), float(x2[-1])
 
 

@@ -238,14 +238,19 @@ def test_tracking_keeps_ids_and_survives_a_missed_frame(tmp_path):
 
 
 def test_state_round_trip():
+    from twin.state import decode, encode
+
     stage = Lanes()
     cam = camera()
-    img = render(cam, [line(1.8), line(-1.8)])
-    stage.process(context(img, cam))
-    state = json.loads(json.dumps(stage.state_dict()))
+    img = render(cam, [line(1.8), line(-1.8, dashed=True)])
+    driving = {"ego": {"speed": 10.0, "yaw_rate": 0.01}}  # paint is carried from frame to frame
+    for i in range(2):
+        stage.process(context(img, cam, i, scene=driving))
+    assert stage.paint and stage.paint[0].dtype == np.int32
+    state = decode(json.loads(json.dumps(encode(stage.state_dict()))), Lanes.state_types)
     other = Lanes()
     other.load_state(state)
-    assert other.process(context(img, cam, 1)) == stage.process(context(img, cam, 1))
+    assert other.process(context(img, cam, 2, scene=driving)) == stage.process(context(img, cam, 2, scene=driving))
 
 
 # --- configuration and the ONNX backend -------------------------------------------------------------
