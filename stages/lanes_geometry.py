@@ -796,6 +796,7 @@ class TrackParams:
     alpha: float = 0.6  # weight of the new measurement in the smoothed coefficients
     keep: int = 8  # frames a reported track survives without a measurement (dashes, occlusions)
     min_hits: int = 4  # measurements before a track is reported (fewer at the start of a sequence)
+    keep_unborn: int = 1  # frames in a row an unreported track may miss (a dashed line is not seen every frame)
     min_gap: float = 1.0  # m: reported lanes nearer than this over their shared range are one too many
     per_side: int = 2  # reported lanes each side of the ego (0 = all)
 
@@ -850,7 +851,7 @@ def track_lanes(tracks: list[dict], fits: list[LaneFit], next_id: int, tp: Track
     lateral offset at ``x_ref``) and smoothed. A track is born (gets an id, is reported)
     after ``min_hits`` measurements, or fewer in the first frames of a sequence (``fresh``
     frames came before this one), so a still image still has lanes; an unborn track dies
-    at its first miss, a born one after ``keep``. Reported lanes that come nearer than
+    after ``keep_unborn`` misses in a row, a born one after ``keep``. Reported lanes that come nearer than
     ``min_gap`` to another (or cross it) give way to the better supported one; at most
     ``per_side`` each side of the ego, the nearest of them ``ego_left``/``ego_right``.
     Returns the tracks, the next free id and the tracks to report (plain dicts)."""
@@ -872,7 +873,7 @@ def track_lanes(tracks: list[dict], fits: list[LaneFit], next_id: int, tp: Track
         new_tracks.append(track_from(f, t["id"], c, t["hits"] + 1, 0))
     new_tracks += [track_from(f, None, np.asarray(f.coeffs), 1, 0) for fi, f in enumerate(fits) if fi not in f_used]
     for ti, t in enumerate(tracks):
-        if ti not in t_used and t["id"] is not None and t["misses"] + 1 <= tp.keep:
+        if ti not in t_used and t["misses"] + 1 <= (tp.keep if t["id"] is not None else tp.keep_unborn):
             new_tracks.append(dict(t, misses=t["misses"] + 1, confidence=t["confidence"] * 0.6))
     need = min(tp.min_hits, fresh + 1)
     for t in sorted(new_tracks, key=lambda t: -t["hits"]):

@@ -38,11 +38,14 @@ def test_a_lane_is_born_after_several_frames_and_keeps_its_id():
 
 
 def test_a_flicker_never_gets_an_id_and_a_lost_lane_dies():
-    tp = lg.TrackParams(min_hits=3, keep=2)
-    frames = [[fit(1.8)], [fit(1.8)], [fit(1.8)]] + [[fit(1.8)] + ([fit(5.0)] if i % 2 else []) for i in range(6)]
+    tp = lg.TrackParams(min_hits=3, keep=2, keep_unborn=1)
+    frames = [[fit(1.8)], [fit(1.8)], [fit(1.8)]] + [[fit(1.8)] + ([fit(5.0)] if i % 3 == 0 else []) for i in range(9)]
     frames += [[], [], [], []]
     out = run_frames(frames, tp)
-    assert {t["id"] for r in out for t in r} == {0}  # the every-other-frame line is never born
+    assert {t["id"] for r in out for t in r} == {0}  # a line seen one frame in three is never born
+    # one seen two frames in three is (a dashed line is not found every frame)
+    frames = [[fit(1.8)]] + [[fit(1.8)] + ([fit(5.0)] if i % 3 else []) for i in range(9)]
+    assert {t["id"] for r in run_frames(frames, tp) for t in r} == {0, 1}
     assert [len(r) for r in out[-4:]] == [1, 1, 0, 0]  # coasts two frames, then gone
 
 
