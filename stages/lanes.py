@@ -17,6 +17,11 @@ Backends of the mask (``backend``):
   The map is resized to the working scale, thresholded at ``onnx_threshold`` and kept
   inside the ground road region; colour still comes from HLS over the lane's pixels.
 
+In a run the mask leaves out the detected objects' boxes, the paint is placed on the
+frame's measured road plane (the ego stage's ``ground``), the last ``memory`` frames' paint,
+carried by the ego motion, joins the fit, and lanes are tracked
+(:func:`twin.stages.lanes_geometry.track_lanes`).
+
 Output: ``{"lanes": [...]}`` (:class:`twin.schema.Lane`): points on the ground (z = 0) in
 the ego frame, metres, near to far; ``coeffs`` of ``y = c0 + c1·x + c2·x²``; colour, style
 (solid/dashed/double), side (ego_left/ego_right/other) and a confidence. Debug images:

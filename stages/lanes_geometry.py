@@ -21,7 +21,9 @@ Method (classical backend):
    yellowness (hue 15-35 of OpenCV's 0-180 and saturation), HLS being the colour space the
    Einstein Vision report found robust to lighting where HSV was not; pixels not
    continued two rows above or below along the lane direction (towards the forward
-   vanishing point) are dropped as clutter.
+   vanishing point) are dropped as clutter, except raised pavement markers (Botts' dots:
+   white ridges that are also brighter than the rows above and below, i.e. short blobs);
+   nothing inside an object's box counts (the car, not the road, is seen there).
 3. **Lanes**: mask pixels map to the ground by look-up and are counted in occupancy cells
    (1 m along x, 5 cm across; a far cell weighs the ground length of its image row), so
    a metre of paint weighs about the same near and far. The lines of one road are near
@@ -37,6 +39,11 @@ Method (classical backend):
    chroma), style from the paint/gap pattern on the image rows the lane crosses (solid,
    dashed, or double from step 3), the nearest lines left/right of the ego are
    ``ego_left``/``ego_right``.
+
+5. **Across frames** (:func:`track_lanes`): tracks carried by the ego motion, born after
+   four measurements, kept eight frames without one; the reported lanes never cross or
+   crowd each other, at most two a side, and end before a placed vehicle
+   (:func:`end_at_vehicles`).
 
 Limitations: the ground is a plane, so lanes climbing a hill beyond the horizon of that
 plane cannot be represented; the horizontal ridge filter loses lines that run nearly
