@@ -44,7 +44,7 @@ BAD = [
     ("stereo", "max_depth", "inf"),
     ("stereo", "mode", "sgbm5way"),
     ("lanes", "onnx_threshold", "1.5"),
-    ("lanes", "scale", "0.05"),
+    ("lanes", "work_width", "32"),
     ("lanes", "max_per_side", "-1"),
     ("traffic_lights", "stay", "-0.1"),
     ("traffic_lights", "green_mix", "0"),
@@ -106,7 +106,7 @@ GOOD = [
     ("stereo", "mode", "hh4", "hh4"),
     ("flow", "stride", "0", 0),  # automatic
     ("flow", "scale", "1", 1.0),
-    ("lanes", "scale", "0.1", 0.1),
+    ("lanes", "work_width", "64", 64),
     ("lanes", "max_per_side", "0", 0),  # all
     ("traffic_lights", "stay", "1", 1.0),
     ("traffic_lights", "trim_max", "0.5", 0.5),
