@@ -1,9 +1,17 @@
-"""``twin eval objects``: car detection and ground-plane range on the KITTI object layout.
+"""``twin eval objects``: detection and ground-plane range on the KITTI object layout.
 
-Protocol: cars are KITTI ``Car`` and ``Van`` with box height >= 25 px and occlusion <= 1;
-other cars and ``DontCare`` regions are ignored (a detection matching them, or lying
-mostly inside a DontCare box, is no false positive). Vehicle detections (car, truck,
-bus) match cars greedily by score at IoU >= 0.5. Range error: |r - r_gt| / r_gt of the
+Protocol of the ``recall``/``precision``/``fp_per_frame`` keys: cars are KITTI ``Car`` and
+``Van`` with box height >= 25 px and occlusion <= 1; other cars and ``DontCare`` regions
+are ignored (a detection matching them, or lying mostly inside a DontCare box, is no false
+positive). Vehicle detections (car, truck, bus) match cars greedily by score at IoU >= 0.5.
+
+Per class (``car_*``, ``person_*``, ``cyclist_*``: recall, precision, fp_per_frame,
+range_err_median), as KITTI counts them: ``car`` is KITTI ``Car`` (``Van``, ``Truck``,
+``Tram``, ``Misc`` ignored) against vehicle detections; ``person`` is ``Pedestrian``
+(``Person_sitting`` and ``Cyclist`` ignored: a rider is a person to the detector) against
+person detections, IoU >= 0.5; ``cyclist`` is ``Cyclist`` against bicycle detections
+with a person riding them, joined into one box (KITTI's holds both), IoU >= 0.5. Labels of every class need height >= 25
+px and occlusion <= 1. Range error: |r - r_gt| / r_gt of the
 ground range ``hypot(X, Z)`` of the lifted box's bottom centre in the camera frame
 against the label ``location``, for matched cars within 40 m that are truncated by at most
 ``--max-truncation`` (0.3, KITTI's "moderate" level: the image border hides the edges the
@@ -37,12 +45,46 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
+#: per class: the detections' classes, the KITTI kinds that count, the kinds ignored
+CLASSES: dict[str, tuple[frozenset, tuple[str, ...], tuple[str, ...]]] = {
+    "car": (VEHICLES, ("Car",), ("Van", "Truck", "Tram", "Misc")),
+    "person": (frozenset({"person"}), ("Pedestrian",), ("Person_sitting", "Cyclist")),
+    "cyclist": (frozenset({"cyclist"}), ("Cyclist",), ()),
+}
+
+
+def with_cyclists(objs: list[dict]) -> list[dict]:
+    """The detections and, for each bicycle with a person riding it, a ``cyclist`` whose
+    box is the union of the two (the person overlapping the bicycle most, standing no
+    lower than it); a bicycle with nobody on it is parked, which KITTI's Cyclist is not."""
+    people = [o for o in objs if o["cls"] == "person" and o.get("box")]
+    pb = boxes_of(people)
+    out = list(objs)
+    for o in objs:
+        if o["cls"] != "bicycle" or not o.get("box"):
+            continue
+        b = boxes_of([o])[0]
+        if len(pb):
+            w = np.clip(np.minimum(b[2], pb[:, 2]) - np.maximum(b[0], pb[:, 0]), 0, None)
+            h = np.clip(np.minimum(b[3], pb[:, 3]) - np.maximum(b[1], pb[:, 1]), 0, None)
+            share = w * h / np.maximum((pb[:, 2] - pb[:, 0]) * (pb[:, 3] - pb[:, 1]), 1e-9)
+            k = int(np.argmax(share))
+            if share[k] >= 0.2 and pb[k, 3] <= b[3]:  # the rider sits on it, not beside it
+                u = np.concatenate((np.minimum(b[:2], pb[k, :2]), np.maximum(b[2:], pb[k, 2:])))
+                out.append(dict(o, cls="cyclist", score=max(o["score"], people[k]["score"]),
+                                box={"x1": u[0], "y1": u[1], "x2": u[2], "y2": u[3]}))
+    return out
+
+
 def match_frame(det_boxes: np.ndarray, det_scores: np.ndarray, labels: list, min_height: float = 25.0,
-                max_occlusion: int = 1, iou: float = 0.5) -> dict:
-    """Greedy matching of one frame's vehicle detections to KITTI labels."""
-    cars = [lb for lb in labels if lb.kind in ("Car", "Van")]
+                max_occlusion: int = 1, iou: float = 0.5, kinds: tuple[str, ...] = ("Car", "Van"),
+                ignore: tuple[str, ...] = ("Truck", "Tram", "Misc")) -> dict:
+    """Greedy matching of one frame's detections (of one class) to the KITTI labels of
+    ``kinds``; labels of ``ignore`` kinds, and those too small or occluded, neither count
+    nor make a detection on them false."""
+    cars = [lb for lb in labels if lb.kind in kinds]
     valid = [lb for lb in cars if lb.height_px >= min_height and lb.occluded <= max_occlusion]
-    ignored = [lb for lb in cars if lb not in valid] + [lb for lb in labels if lb.kind in ("Truck", "Tram", "Misc")]
+    ignored = [lb for lb in cars if lb not in valid] + [lb for lb in labels if lb.kind in ignore]
     dontcare = np.array([lb.box for lb in labels if lb.kind == "DontCare"]).reshape(-1, 4)
     order = np.argsort(-det_scores, kind="stable")
     iou_v = box_iou(det_boxes, [lb.box for lb in valid])
@@ -118,15 +160,26 @@ def run(args: argparse.Namespace) -> dict:
     tp = fp = gt = 0
     pairs: list[tuple[float, float]] = []
     pairs_all: list[tuple[float, float]] = []
+    per = {c: {"tp": 0, "fp": 0, "gt": 0, "pairs": []} for c in CLASSES}
     for i, frame in enumerate(frames):
         stem = Path(source.left[i]).stem
         labels = read_object_labels(labels_dir / f"{stem}.txt")
+        cam = source.frame(i).calib.camera
+        every = with_cyclists(frame["objects"])
+        for name, (det_cls, kinds, ignore) in CLASSES.items():
+            mine = [o for o in every if o["cls"] in det_cls]
+            m = match_frame(boxes_of(mine), np.array([o["score"] for o in mine]), labels, kinds=kinds, ignore=ignore)
+            acc = per[name]
+            acc["tp"] += len(m["matches"])
+            acc["fp"] += m["fp"]
+            acc["gt"] += m["gt"]
+            acc["pairs"] += [(camera_range(cam, mine[d]["center"]), float(np.hypot(lb.location[0], lb.location[2])))
+                             for d, lb in m["matches"] if mine[d].get("center") and lb.truncated <= args.max_truncation]
         objs = [o for o in frame["objects"] if o["cls"] in VEHICLES]
         boxes = boxes_of(objs)
         scores = np.array([o["score"] for o in objs])
         m = match_frame(boxes, scores, labels)
         tp, fp, gt = tp + len(m["matches"]), fp + m["fp"], gt + m["gt"]
-        cam = source.frame(i).calib.camera
         for d, lb in m["matches"]:
             if objs[d].get("center"):
                 pair = (camera_range(cam, objs[d]["center"]), float(np.hypot(lb.location[0], lb.location[2])))
@@ -139,5 +192,12 @@ def run(args: argparse.Namespace) -> dict:
     metrics |= range_errors(pairs)
     everything = range_errors(pairs_all)
     metrics |= {f"{k}_incl_truncated": everything[k] for k in ("range_err_median", "range_err_p90", "range_count")}
+    n = max(len(frames), 1)
+    for name, acc in per.items():
+        metrics |= {f"{name}_gt": acc["gt"],
+                    f"{name}_recall": round(acc["tp"] / acc["gt"], 4) if acc["gt"] else None,
+                    f"{name}_precision": round(acc["tp"] / (acc["tp"] + acc["fp"]), 4) if acc["tp"] + acc["fp"] else None,
+                    f"{name}_fp_per_frame": round(acc["fp"] / n, 4),
+                    f"{name}_range_err_median": range_errors(acc["pairs"])["range_err_median"]}
     metrics["ms_per_frame"] = {k: v["mean_ms"] for k, v in summary.timings.items()}
     return metrics
