@@ -19,7 +19,7 @@ from twin.errors import InputError
 from twin.kitti import KITTI_TO_TWIN, read_object_labels, read_tracking_labels
 from twin.objects import Objects, box_containment, box_dict, box_iou
 from twin.stage import Context, Stage, StageConfig, option
-from twin.vocab import COCO_TO_TWIN, PART_PRONE, VEHICLES
+from twin.vocab import COCO_TO_TWIN, PART_PRONE, ROAD_CLASSES, VEHICLES
 
 from .draw import draw_boxes
 
@@ -37,9 +37,44 @@ class DetectConfig(StageConfig):
     tile_aspect: float = option(1.35, 1)  # nanodet: tile width over height (3 tiles for 1242x375 instead of 5)
     full_frame: bool = False  # nanodet: one more squashed pass over the whole frame (large near objects)
     min_height: float = option(8.0, 0)  # px; smaller boxes are noise at any range that matters
-    drop_parts: bool = True  # drop people / bikes that are part of a vehicle's box (see drop_vehicle_parts)
+    drop_parts: bool = True  # drop people / bikes inside a vehicle's box and vehicles' part boxes (drop_vehicle_*)
     confirm_people: bool = True  # nanodet: a second network (CenterNet) re-checks unsure people (confirm_people)
     confirm_below: float = option(0.6, 0, 1)  # ... those scored under this
+    # detectors: a road object whose height, standing where its box meets the road, is
+    # outside these multiples of its class height is dropped (0 = no limit; road_geometry)
+    height_ratio_min: float = option(0.55, 0)
+    height_ratio_max: float = option(1.7, 0)
+
+
+def road_geometry(det: Objects, camera, lo: float, hi: float) -> Objects:
+    """The detections the road's geometry allows, vehicles relabelled by their height.
+
+    A car, truck, bus, motorcycle, bicycle or person standing where its box's bottom meets
+    the road has a height (:func:`twin.lifting.ground_heights`). A truck or bus no taller
+    than ``hi`` times a car is a car (the detector's vehicle classes blur; a bus is never
+    1.7 m tall). Outside ``lo``..``hi`` times its class height (a truck or bus: from a
+    car's to a bus's) the box is something else: a bus on a building, a far blob at the horizon that
+    would be 20 m tall, a car half a metre high. Boxes cut by the image bottom or reaching
+    above the horizon are kept as they are (nothing to tell)."""
+    from twin.lifting import ground_heights
+    from twin.vocab import size_prior
+
+    road = det.of_class(ROAD_CLASSES)
+    if not road.any() or (lo <= 0 and hi <= 0):
+        return det
+    height, told = ground_heights(camera, det.xyxy)
+    lo, hi = lo if lo > 0 else 0.0, hi if hi > 0 else np.inf
+    car_h, big_h = size_prior("car")[2], max(size_prior("truck")[2], size_prior("bus")[2])
+    cls = det.cls.copy()
+    big = told & np.isin(cls.astype(str), ["truck", "bus"]) & (height <= hi * car_h)
+    cls[big] = "car"
+    own = np.array([size_prior(c)[2] for c in cls.tolist()]).reshape(-1)
+    large = np.isin(cls.astype(str), ["truck", "bus"])  # from a van's height to a double-decker's
+    low = np.where(large, car_h, own) * lo
+    high = np.where(large, big_h, own) * hi
+    keep = ~(told & road & ((height < low) | (height > high)))
+    out = Objects(det.xyxy, cls, det.score, det.key, det.fields)
+    return out[keep]
 
 
 def drop_vehicle_parts(det: Objects, share: float = 0.85, slack: float = 0.05) -> Objects:
@@ -61,6 +96,24 @@ def drop_vehicle_parts(det: Objects, share: float = 0.85, slack: float = 0.05) -
         (p[:, None, 1] >= v[None, :, 1]) & (det.score[veh][None, :] > det.score[cand][:, None])
     keep = np.ones(len(det), bool)
     keep[np.flatnonzero(cand)[inside.any(axis=1)]] = False
+    return det[keep]
+
+
+def drop_vehicle_doubles(det: Objects, share: float = 0.8, foot: float = 0.2) -> Objects:
+    """Without the vehicle boxes that are a part or a double of a better one: lying at
+    least ``share`` inside a higher-scoring vehicle box with the bottom edge within
+    ``foot`` of that box's height of its bottom (standing where it stands). A car seen
+    behind a nearer one may lie inside the nearer one's box too, but it stands farther
+    away: its bottom edge is higher in the image."""
+    veh = np.flatnonzero(det.of_class(VEHICLES))
+    if len(veh) < 2:
+        return det
+    b, sc = det.xyxy[veh], det.score[veh]
+    h = b[:, 3] - b[:, 1]
+    same_foot = np.abs(b[:, None, 3] - b[None, :, 3]) <= foot * h[None, :]
+    double = (box_containment(b, b) >= share) & same_foot & (sc[None, :] > sc[:, None])
+    keep = np.ones(len(det), bool)
+    keep[veh[double.any(axis=1)]] = False
     return det[keep]
 
 
@@ -243,7 +296,7 @@ class Detect(Stage):
         boxes, scores, ids = net.detect(image, score_threshold=c.score_threshold, iou=c.iou)
         det = Objects.create(boxes, scores, [COCO_TO_TWIN.get(net.class_names[i], "other") for i in ids.tolist()])
         if c.drop_parts:
-            det = drop_vehicle_parts(det)
+            det = drop_vehicle_doubles(drop_vehicle_parts(det))
         if c.confirm_people and c.backend == "nanodet":
             det = confirm_people(det, image, self._second_opinion, c.confirm_below)
         return det
@@ -257,6 +310,8 @@ class Detect(Stage):
             det = self.detect(ctx.frame.image)
         h = det.xyxy[:, 3] - det.xyxy[:, 1]
         det = det[(h >= c.min_height) & (c.keep_other | (det.cls != "other"))]
+        if self._files is None:  # replayed boxes are taken as they are
+            det = road_geometry(det, ctx.calib.camera, c.height_ratio_min, c.height_ratio_max)
         scene = to_scene(det, k.width, k.height)
         if ctx.frame.load_image is not None:
             everything = scene["objects"] + [dict(x, cls="traffic_light") for x in scene["traffic_lights"]] + \

@@ -88,7 +88,9 @@ def test_user_yolo_model_through_the_stage(tmp_path):
 
     model = tmp_path / "yolo.onnx"
     tiny_yolo(model, [[32, 32, 16, 32], [10, 10, 4, 4]], [[0.1, 0.95], [0.8, 0.1]])
-    stage = Detect(DetectConfig(backend="yolo", model=str(model), min_height=0.0))
+    # the made-up boxes are no real objects on a road: the geometry check is off here
+    stage = Detect(DetectConfig(backend="yolo", model=str(model), min_height=0.0, height_ratio_min=0.0,
+                                height_ratio_max=0.0))
     img = np.zeros((128, 128, 3), np.uint8)  # square: one letterboxed pass, scale 2
     from twin.calib import Calibration
     from twin.geometry import Camera, Intrinsics
@@ -207,3 +209,32 @@ def test_centernet_checks_its_model(tmp_path):
         CenterNet(bad)
     boxes, scores, ids = CenterNet().detect(np.full((300, 300, 3), 128, np.uint8))
     assert boxes.shape == (len(scores), 4) and len(ids) == len(scores)
+
+
+def test_the_road_geometry_refuses_impossible_heights_and_relabels_small_trucks():
+    from twin.geometry import Camera, Intrinsics
+    from twin.objects import Objects
+    from twin.stages.detect import road_geometry
+
+    cam = Camera.mounted(Intrinsics(700.0, 700.0, 600.0, 180.0, 1200, 360), 1.65)
+    # bottom edges on the road 20 m ahead (v = 180 + 700 * 1.65 / 20): a car 1.5 m tall is
+    # 52 px high there, a bus 3.2 m 112 px
+    v = 180 + 700 * 1.65 / 20
+    boxes = [[100, v - 52, 180, v], [300, v - 112, 500, v], [600, v - 52, 700, v],  # car, bus, "bus" 1.5 m tall
+             [800, v - 300, 900, v], [950, v - 10, 1000, v],  # a car 8.6 m tall, one 0.3 m tall
+             [1000, 100, 1100, 359.5]]  # cut by the image bottom: nothing to tell
+    det = Objects.create(np.array(boxes), [0.9] * 6, ["car", "bus", "bus", "car", "car", "car"])
+    out = road_geometry(det, cam, 0.55, 1.7)
+    assert out.key.tolist() == [0, 1, 2, 5]
+    assert out.cls.tolist() == ["car", "bus", "car", "car"]
+    assert len(road_geometry(det, cam, 0.0, 0.0)) == 6
+
+
+def test_part_boxes_of_a_vehicle_are_dropped_but_not_the_car_behind():
+    from twin.objects import Objects
+    from twin.stages.detect import drop_vehicle_doubles
+
+    det = Objects.create(np.array([[100, 100, 300, 220], [110, 140, 200, 218],  # a car and a box on its rear half
+                                   [150, 90, 250, 160]]),  # a car farther away, seen over the first one's roof
+                         [0.8, 0.5, 0.4], ["car", "car", "car"])
+    assert drop_vehicle_doubles(det).key.tolist() == [0, 2]

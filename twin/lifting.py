@@ -47,6 +47,21 @@ def near_depth_from_height(box_h: np.ndarray, size: np.ndarray, fy: float, cam_h
     return z
 
 
+def ground_heights(camera: Camera, boxes: np.ndarray, horizon_margin: float = 4.0,
+                   border: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
+    """The height (m) each box would have standing on the road where its bottom edge
+    meets it (``box height x depth / fy``), and whether that can be told: the bottom edge
+    is inside the image and below the horizon. A box whose height is impossible for its
+    class is not that object (a bus on a building, a car in a wall)."""
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
+    k = camera.intrinsics
+    x1, y1, x2, y2 = boxes.T
+    ground, hit = camera.pixel_to_ground(np.column_stack(((x1 + x2) / 2, y2)))
+    told = hit & (y2 - camera.horizon_v() > horizon_margin) & (y2 < k.height - border)
+    z = camera.ego_to_cam(np.where(told[:, None], ground, 0.0))[:, 2]
+    return np.where(told, (y2 - y1) * z / k.fy, np.nan), told
+
+
 def lift_ground(camera: Camera, boxes: np.ndarray, sizes: np.ndarray, truncated: np.ndarray,
                 horizon_margin: float = 4.0, refine_size: bool = True, pitch_sigma: float = 0.015,
                 height_sigma: float | np.ndarray = 0.08, border: float = 2.0, extra_z: np.ndarray | None = None,

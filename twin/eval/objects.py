@@ -3,7 +3,8 @@
 Protocol of the ``recall``/``precision``/``fp_per_frame`` keys: cars are KITTI ``Car`` and
 ``Van`` with box height >= 25 px and occlusion <= 1; other cars and ``DontCare`` regions
 are ignored (a detection matching them, or lying mostly inside a DontCare box, is no false
-positive). Vehicle detections (car, truck, bus) match cars greedily by score at IoU >= 0.5.
+positive), and so is a detection lower than 25 px that matches no car (KITTI's devkit
+ignores detections below the height its labels need). Vehicle detections (car, truck, bus) match cars greedily by score at IoU >= 0.5.
 
 Per class (``car_*``, ``person_*``, ``cyclist_*``: recall, precision, fp_per_frame,
 range_err_median), as KITTI counts them: ``car`` is KITTI ``Car`` (``Van``, ``Truck``,
@@ -90,7 +91,7 @@ def match_frame(det_boxes: np.ndarray, det_scores: np.ndarray, labels: list, min
     iou_v = box_iou(det_boxes, [lb.box for lb in valid])
     iou_i = box_iou(det_boxes, [lb.box for lb in ignored])
     taken = np.zeros(len(valid), bool)
-    matches, fp = [], 0
+    matches, false = [], []
     for d in order:
         if len(valid):
             cand = np.where(~taken, iou_v[d], -1.0)
@@ -101,14 +102,16 @@ def match_frame(det_boxes: np.ndarray, det_scores: np.ndarray, labels: list, min
                 continue
         if len(ignored) and iou_i[d].max() >= iou:
             continue
+        if det_boxes[d, 3] - det_boxes[d, 1] < min_height:
+            continue  # KITTI's devkit ignores detections smaller than the labels that count
         if len(dontcare):
             b = det_boxes[d]
             w = np.clip(np.minimum(b[2], dontcare[:, 2]) - np.maximum(b[0], dontcare[:, 0]), 0, None)
             h = np.clip(np.minimum(b[3], dontcare[:, 3]) - np.maximum(b[1], dontcare[:, 1]), 0, None)
             if (w * h).max() >= 0.5 * max((b[2] - b[0]) * (b[3] - b[1]), 1e-9):
                 continue
-        fp += 1
-    return {"matches": matches, "fp": fp, "gt": len(valid)}
+        false.append(int(d))
+    return {"matches": matches, "fp": len(false), "false": false, "gt": len(valid)}
 
 
 def camera_range(camera, center_ego: list[float]) -> float:
