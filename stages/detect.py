@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 
 from twin.errors import InputError
+from twin.geometry import Camera
 from twin.kitti import KITTI_TO_TWIN, read_object_labels, read_tracking_labels
 from twin.objects import Objects, box_containment, box_dict, box_iou
 from twin.stage import Context, Stage, StageConfig, option
@@ -44,6 +45,31 @@ class DetectConfig(StageConfig):
     # outside these multiples of its class height is dropped (0 = no limit; road_geometry)
     height_ratio_min: float = option(0.55, 0)
     height_ratio_max: float = option(1.7, 0)
+    # detectors: a road object scored from this up to score_threshold is kept when the road
+    # agrees with it: its height there within geometry_fit times its class height and its
+    # box at least geometry_min_px high (0 = no such second chance)
+    geometry_score: float = option(0.25, 0, 1)
+    geometry_fit: float = option(1.3, 1)
+    geometry_min_px: float = option(40.0, 0)
+
+
+def class_heights(cls) -> np.ndarray:
+    from twin.vocab import size_prior
+
+    return np.array([size_prior(c)[2] for c in np.asarray(cls).tolist()], np.float64).reshape(-1)
+
+
+def road_agrees(det: Objects, camera, fit: float, min_px: float) -> np.ndarray:
+    """``(N,)`` bool: road objects whose height, standing where their bottom meets the
+    road, is within ``fit`` times their class height (either way), their box at least
+    ``min_px`` high: the geometry vouches for them."""
+    from twin.lifting import ground_heights
+
+    height, told = ground_heights(camera, det.xyxy)
+    ratio = height / class_heights(det.cls)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        close = np.abs(np.log(np.where(told, ratio, 1e9))) <= np.log(fit)
+    return told & close & det.of_class(ROAD_CLASSES) & (det.xyxy[:, 3] - det.xyxy[:, 1] >= min_px)
 
 
 def road_geometry(det: Objects, camera, lo: float, hi: float) -> Objects:
@@ -68,7 +94,7 @@ def road_geometry(det: Objects, camera, lo: float, hi: float) -> Objects:
     cls = det.cls.copy()
     big = told & np.isin(cls.astype(str), ["truck", "bus"]) & (height <= hi * car_h)
     cls[big] = "car"
-    own = np.array([size_prior(c)[2] for c in cls.tolist()]).reshape(-1)
+    own = class_heights(cls)
     large = np.isin(cls.astype(str), ["truck", "bus"])  # from a van's height to a double-decker's
     low = np.where(large, car_h, own) * lo
     high = np.where(large, big_h, own) * hi
@@ -290,11 +316,20 @@ class Detect(Stage):
         boxes, scores, ids = self._second.detect(crop)
         return boxes, scores, [COCO_TO_TWIN.get(self._second.class_names[i], "other") for i in ids.tolist()]
 
-    def detect(self, image: np.ndarray) -> Objects:
+    def detect(self, image: np.ndarray, camera: Camera | None = None) -> Objects:
+        """The network's objects in ``image``; with the ``camera`` the road's geometry
+        refuses impossible ones (:func:`road_geometry`) and vouches for unsure ones
+        (:func:`road_agrees`, scored from ``geometry_score``)."""
         c = self.config
         net = self._network()
-        boxes, scores, ids = net.detect(image, score_threshold=c.score_threshold, iou=c.iou)
+        second = camera is not None and 0 < c.geometry_score < c.score_threshold
+        boxes, scores, ids = net.detect(image, score_threshold=c.geometry_score if second else c.score_threshold,
+                                        iou=c.iou)
         det = Objects.create(boxes, scores, [COCO_TO_TWIN.get(net.class_names[i], "other") for i in ids.tolist()])
+        if camera is not None:
+            det = road_geometry(det, camera, c.height_ratio_min, c.height_ratio_max)
+            if second:
+                det = det[(det.score >= c.score_threshold) | road_agrees(det, camera, c.geometry_fit, c.geometry_min_px)]
         if c.drop_parts:
             det = drop_vehicle_doubles(drop_vehicle_parts(det))
         if c.confirm_people and c.backend == "nanodet":
@@ -304,14 +339,12 @@ class Detect(Stage):
     def process(self, ctx: Context) -> dict:
         c = self.config
         k = ctx.calib.camera.intrinsics
-        if self._files is not None:
+        if self._files is not None:  # replayed boxes are taken as they are
             det = self._files.get(frame_key(ctx.frame.image_path, ctx.frame.index))
         else:
-            det = self.detect(ctx.frame.image)
+            det = self.detect(ctx.frame.image, ctx.calib.camera)
         h = det.xyxy[:, 3] - det.xyxy[:, 1]
         det = det[(h >= c.min_height) & (c.keep_other | (det.cls != "other"))]
-        if self._files is None:  # replayed boxes are taken as they are
-            det = road_geometry(det, ctx.calib.camera, c.height_ratio_min, c.height_ratio_max)
         scene = to_scene(det, k.width, k.height)
         if ctx.frame.load_image is not None:
             everything = scene["objects"] + [dict(x, cls="traffic_light") for x in scene["traffic_lights"]] + \

@@ -238,3 +238,18 @@ def test_part_boxes_of_a_vehicle_are_dropped_but_not_the_car_behind():
                                    [150, 90, 250, 160]]),  # a car farther away, seen over the first one's roof
                          [0.8, 0.5, 0.4], ["car", "car", "car"])
     assert drop_vehicle_doubles(det).key.tolist() == [0, 2]
+
+
+def test_the_road_vouches_for_unsure_objects_of_the_right_size():
+    from twin.geometry import Camera, Intrinsics
+    from twin.objects import Objects
+    from twin.stages.detect import road_agrees
+
+    cam = Camera.mounted(Intrinsics(700.0, 700.0, 600.0, 180.0, 1200, 360), 1.65)
+    v20, v10 = 180 + 700 * 1.65 / 20, 180 + 700 * 1.65 / 10  # road 20 m and 10 m ahead
+    boxes = [[100, v20 - 54, 180, v20],  # a car 1.54 m tall 20 m out
+             [300, v10 - 54, 380, v10],  # the same box 10 m out: 0.77 m tall, not a car
+             [500, v20 - 30, 560, v20],  # a small far box: too few pixels to vouch for
+             [700, v20 - 54, 780, v20]]  # a sign is no road object
+    det = Objects.create(np.array(boxes), [0.3] * 4, ["car", "car", "person", "sign"])
+    assert road_agrees(det, cam, 1.3, 40.0).tolist() == [True, False, False, False]
