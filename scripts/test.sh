@@ -9,4 +9,7 @@ if ! command -v chromium >/dev/null 2>&1 && command -v apt-get >/dev/null 2>&1 &
     >/dev/null 2>&1 || echo "chromium could not be installed: the browser tests will skip"
 fi
 python3 -m pip install -q -e ".[test]"
+# TrackEval's metrics for the synthetic tracking evaluation; its declared dependencies would
+# replace opencv-python-headless by opencv-python, and its metrics need only numpy and scipy
+python3 -m pip install -q --no-deps "trackeval==1.3.0"
 python3 -m pytest -q

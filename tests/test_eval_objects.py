@@ -71,3 +71,48 @@ def test_tracking_with_labelled_boxes():
     assert m["velocity_err_median"] <= 1.0
     assert m["id_switches"] / m["matched"] < 0.01
     assert m["velocity_count"] > 1000
+
+
+def test_tracking_metrics_of_made_up_tracks():
+    import pytest
+
+    pytest.importorskip("trackeval", reason="TrackEval is installed by scripts/test.sh (pip install --no-deps trackeval)")
+
+    def obj(i, x, cls="car"):
+        return {"id": i, "box": box(x, 100, x + 50, 150), "cls": cls}
+
+    truth = [[obj(1, 100), obj(2, 400)] for _ in range(10)]
+    perfect = tracking.tracking_metrics(truth, [[obj(7, 100), obj(9, 400)] for _ in range(10)])
+    assert perfect["idf1"] == 1.0 and perfect["mota"] == 1.0 and perfect["hota"] > 0.99
+    assert perfect["id_switches"] == 0 and perfect["track_length_median"] == 10
+    # the first object's id changes halfway: one switch, IDF1 drops, MOTA barely
+    switched = [[obj(7 if t < 5 else 8, 100), obj(9, 400)] for t in range(10)]
+    m = tracking.tracking_metrics(truth, switched)
+    assert m["id_switches"] == 1 and m["idf1"] == pytest.approx(0.75) and m["mota"] == pytest.approx(0.95)
+    # a box of another family never matches
+    wrong = tracking.tracking_metrics(truth, [[obj(7, 100, "person"), obj(9, 400)] for _ in range(10)])
+    assert wrong["recall"] == 0.5 and wrong["precision"] == 0.5
+
+
+def test_objects_hidden_behind_nearer_ones_are_ignored():
+    import numpy as np
+
+    near = {"id": 1, "box": box(100, 100, 300, 250), "cls": "car", "center": [10.0, 0.0, 0.7]}
+    behind = {"id": 2, "box": box(150, 120, 250, 200), "cls": "car", "center": [25.0, 0.0, 0.7]}  # inside the near one
+    beside = {"id": 3, "box": box(400, 120, 500, 200), "cls": "car", "center": [25.0, 5.0, 0.7]}
+    share = tracking.visible_share(np.array([[100, 100, 300, 250], [150, 120, 250, 200]]), np.array([10.0, 25.0]))
+    assert share.tolist() == [1.0, 0.0]
+    out = [dict(behind, id=8), dict(beside, id=9)]
+    g, t = tracking.drop_hidden([near, behind, beside], out, 0.5)
+    assert [o["id"] for o in g] == [1, 3] and [o["id"] for o in t] == [9]  # the box on the hidden car goes too
+
+
+def test_detector_and_tracker_on_a_synthetic_drive():
+    import pytest
+
+    pytest.importorskip("trackeval", reason="TrackEval is installed by scripts/test.sh (pip install --no-deps trackeval)")
+    m = run(tracking, "--synth-seed", "1", "--frames", "30", "--quiet")
+    assert m["frames"] == 30 and m["gt_tracks"] >= 3
+    assert all(k in m for k in ("idf1", "mota", "hota", "id_switches", "track_length_median"))
+    # regression floor: IDF1 0.73 over 90 frames of seed 1 (issue #16's target is 0.85)
+    assert m["idf1"] >= 0.4 and m["recall"] >= 0.5
