@@ -15,6 +15,7 @@ from .ego import Ego
 from .flow import Flow
 from .indicator import Indicator
 from .lanes import Lanes
+from .lead import Lead
 from .lift import Lift
 from .motion import Motion
 from .stereo import Stereo
@@ -22,6 +23,6 @@ from .track import Track
 from .traffic_lights import TrafficLights
 
 STAGES: dict[str, type[Stage]] = {s.name: s for s in (Detect, Lift, Track, Stereo, Lanes, TrafficLights, Brake,
-                                                        Indicator, Flow, Ego, Motion)}
+                                                        Indicator, Flow, Ego, Motion, Lead)}
 for _stage in STAGES.values():
     check_declarations(_stage)

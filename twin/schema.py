@@ -17,7 +17,7 @@ from typing import Annotated, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
-SCHEMA_VERSION = "1.1"
+SCHEMA_VERSION = "1.2"
 SCHEMA_FILE = Path(__file__).with_name("scene.schema.json")
 
 Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
@@ -156,6 +156,18 @@ class Event(Model):
     track_id: int | None = None
 
 
+class Lead(Model):
+    """The nearest road user in the ego's path (the lead stage)."""
+
+    object: int = Field(ge=0, description="its position in this frame's objects")
+    track_id: int | None = None
+    cls: ObjectClass
+    distance: float = Field(description="gap from the ego origin to its rear along x, m")
+    lateral: float = Field(description="its centre's y, m")
+    closing_speed: float | None = Field(None, description="how fast the gap shrinks, m/s (negative: it grows)")
+    ttc: float | None = Field(None, ge=0, description="time to collision at that closing speed, s")
+
+
 class Frame(Model):
     """One frame of the scene."""
 
@@ -171,6 +183,7 @@ class Frame(Model):
     traffic_lights: list[TrafficLight] = Field(default_factory=list)
     signs: list[Sign] = Field(default_factory=list)
     events: list[Event] = Field(default_factory=list)
+    lead: Lead | None = Field(None, description="the lead object, where one is in the ego's path")
     debug: dict[str, RunPath] = Field(default_factory=dict, description="debug image name -> path relative to the run folder")
     files: dict[str, RunPath] = Field(default_factory=dict, description="side file name -> path relative to the run "
                                   "folder; 'stereo/points': binary PLY point cloud (x y z float32 in the ego "

@@ -28,6 +28,7 @@ Entity tree (Z-up world = the ego frame of the first frame; timelines ``frame`` 
     debug/STAGE/NAME                        per-stage debug images (decoded, re-encoded as PNG)
     events                                  TextLog of the frame's events
     plots/ego_speed                         Scalars
+    plots/lead_gap                          Scalars (the lead's distance, m)
 
 Static assets (meshes, annotation, view coordinates) are logged once; per frame only
 poses and the frame's own data. Entities that had data on the previous frame and have
@@ -123,8 +124,8 @@ def encode_image(path: Path, image_format: str = "jpeg", quality: int = 85) -> t
 # --------------------------------------------------------------------------- blueprint --
 def blueprint(debug_names: list[str] = (), *, play_state: str | None = None, panels: str = "collapsed",
               fps: float | None = None):
-    """The 3D twin beside the camera view; debug images, events and the ego speed in
-    tabs below the camera. ``panels`` is the state of the side panels."""
+    """The 3D twin beside the camera view; debug images, events and the ego speed with
+    the lead's gap in tabs below the camera. ``panels`` is the state of the side panels."""
     import rerun.blueprint as rrb
 
     # the view's origin is the ego, so the eye rides along with it (eye in ego coordinates)
@@ -139,7 +140,7 @@ def blueprint(debug_names: list[str] = (), *, play_state: str | None = None, pan
                                contents=["$origin/**", "/world/ego/lanes", "/world/ego/objects/**",
                                          "/world/ego/traffic_lights", "/world/ego/signs"])
     below = [rrb.Spatial2DView(name=n, origin=f"debug/{n}") for n in debug_names]
-    below += [rrb.TimeSeriesView(name="ego speed", origin="plots"), rrb.TextLogView(name="events", origin="events")]
+    below += [rrb.TimeSeriesView(name="ego speed, lead gap", origin="plots"), rrb.TextLogView(name="events", origin="events")]
     right = rrb.Vertical(camera, rrb.Tabs(*below), row_shares=[3, 2])
     return rrb.Blueprint(
         rrb.Horizontal(twin3d, right, column_shares=[3, 2]),
@@ -293,6 +294,8 @@ class RecordingWriter:
                                             quaternion=rr.Quaternion(xyzw=yaw_quat_xyzw(pose.yaw))))
         if frame.ego.speed is not None:
             rec.log("plots/ego_speed", rr.Scalars(frame.ego.speed))
+        if frame.lead is not None:
+            rec.log("plots/lead_gap", rr.Scalars(frame.lead.distance))
         self._camera(frame)
         self._lanes(frame, pose.odometer)
         self._objects(frame)

@@ -914,6 +914,19 @@ def lane_band(left: np.ndarray | None, right: np.ndarray | None, *, margin: floa
     return v.astype(np.float32), f.astype(np.uint32)
 
 
+def lead_label(lead) -> str:
+    """One line on the lead (``twin.schema.Lead``): what, how far, how fast it closes."""
+    if lead is None:
+        return "no lead"
+    who = f"{lead.cls} #{lead.track_id}" if lead.track_id is not None else lead.cls
+    out = f"lead {who} at {lead.distance:.1f} m"
+    if lead.closing_speed is not None:
+        out += f" · closing {lead.closing_speed:+.1f} m/s"
+    if lead.ttc is not None:
+        out += f" · TTC {lead.ttc:.1f} s"
+    return out
+
+
 def _points(lane: Lane) -> np.ndarray:
     return np.asarray(lane.points, dtype=np.float64).reshape(-1, 3)
 

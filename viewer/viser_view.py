@@ -32,9 +32,9 @@ from twin.vocab import MOTOR_VEHICLES
 
 from .run_folder import (FOLLOW_EYE, LABEL_LIFT, LAMP_SLOTS, MESH_FOR_CLASS, MESH_FOR_SIGN, EgoPose, MeshLibrary,
                          RunFolder, bind_address, check_port, ego_lane_surface, ego_poses, fixture_placement,
-                         lamp_offsets, lamp_size, lamps_lit, lane_strips, light_label, mat_to_quat_xyzw, object_info,
-                         object_label, object_size, read_image, ribbon, road_surface, server_port, sign_label,
-                         skeleton_segments, url_host, velocity_arrow, yaw_quat_wxyz)
+                         lamp_offsets, lamp_size, lamps_lit, lane_strips, lead_label, light_label, mat_to_quat_xyzw,
+                         object_info, object_label, object_size, read_image, ribbon, road_surface, server_port,
+                         sign_label, skeleton_segments, url_host, velocity_arrow, yaw_quat_wxyz)
 
 LAYERS = ("road & lanes", "objects", "labels", "velocity", "lamps", "traffic lights", "signs", "skeletons",
           "point clouds", "camera image")
@@ -613,7 +613,8 @@ class ViserTwin:
         events = "".join(f"\n- {e.kind}: {e.message}" for e in frame.events)
         self.info.content = (f"**frame {frame.index}** ({i + 1}/{len(self.frames)}) · t = {frame.timestamp:.2f} s  \n"
                              f"ego {speed} · {len(frame.objects)} objects · {len(frame.lanes)} lanes · "
-                             f"{len(frame.traffic_lights)} lights · {len(frame.signs)} signs{events}"
+                             f"{len(frame.traffic_lights)} lights · {len(frame.signs)} signs  \n"
+                             f"{lead_label(frame.lead)}{events}"
                              + (f"  \n*{self.run.timing_note}*" if self.run.timing_note else ""))
         if self.selected:
             self._show_pick()
