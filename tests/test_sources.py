@@ -137,3 +137,9 @@ def test_detect_kind(tmp_path):
     assert detect_kind(tmp_path / "y") == "synthetic"
     with pytest.raises(InputError):
         detect_kind(Path(tmp_path / "zz"))
+    # a KITTI tracking root holds sequences: the error names one to run
+    (tmp_path / "t" / "image_02" / "0003").mkdir(parents=True)
+    (tmp_path / "t" / "calib").mkdir()
+    with pytest.raises(InputError, match=r"tracking sequences \(1\): run one of them, e.g. .*image_02/0003"):
+        detect_kind(tmp_path / "t")
+    assert detect_kind(tmp_path / "t" / "image_02" / "0003") == "kitti-tracking"

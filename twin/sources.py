@@ -530,6 +530,10 @@ def detect_kind(path: Path) -> str:
         return "kitti-odometry"
     if path.parent.name == "image_02" and (path.parent.parent / "calib").is_dir():
         return "kitti-tracking"
+    if (path / "image_02").is_dir() and (path / "calib").is_dir() and not (path / "image_02" / "data").is_dir():
+        seqs = sorted(p.name for p in (path / "image_02").iterdir() if p.is_dir())
+        example = path / "image_02" / (seqs[0] if seqs else "0000")
+        raise InputError(f"{path} holds KITTI tracking sequences ({len(seqs)}): run one of them, e.g. {example}")
     if (path / "image_02" / "data").is_dir() or (path.name == "data" and path.parent.name == "image_02"):
         return "kitti-raw"
     if ((path / "left").is_dir() and (path / "right").is_dir()) or \
