@@ -53,20 +53,14 @@ class DetectConfig(StageConfig):
     geometry_min_px: float = option(40.0, 0)
 
 
-def class_heights(cls) -> np.ndarray:
-    from twin.vocab import size_prior
-
-    return np.array([size_prior(c)[2] for c in np.asarray(cls).tolist()], np.float64).reshape(-1)
-
-
 def road_agrees(det: Objects, camera, fit: float, min_px: float) -> np.ndarray:
     """``(N,)`` bool: road objects whose height, standing where their bottom meets the
     road, is within ``fit`` times their class height (either way), their box at least
     ``min_px`` high: the geometry vouches for them."""
-    from twin.lifting import ground_heights
+    from twin.lifting import ground_heights, size_priors
 
     height, told = ground_heights(camera, det.xyxy)
-    ratio = height / class_heights(det.cls)
+    ratio = height / size_priors(det.cls.tolist())[:, 2]
     with np.errstate(invalid="ignore", divide="ignore"):
         close = np.abs(np.log(np.where(told, ratio, 1e9))) <= np.log(fit)
     return told & close & det.of_class(ROAD_CLASSES) & (det.xyxy[:, 3] - det.xyxy[:, 1] >= min_px)
@@ -82,7 +76,7 @@ def road_geometry(det: Objects, camera, lo: float, hi: float) -> Objects:
     car's to a bus's) the box is something else: a bus on a building, a far blob at the horizon that
     would be 20 m tall, a car half a metre high. Boxes cut by the image bottom or reaching
     above the horizon are kept as they are (nothing to tell)."""
-    from twin.lifting import ground_heights
+    from twin.lifting import ground_heights, size_priors
     from twin.vocab import size_prior
 
     road = det.of_class(ROAD_CLASSES)
@@ -94,7 +88,7 @@ def road_geometry(det: Objects, camera, lo: float, hi: float) -> Objects:
     cls = det.cls.copy()
     big = told & np.isin(cls.astype(str), ["truck", "bus"]) & (height <= hi * car_h)
     cls[big] = "car"
-    own = class_heights(cls)
+    own = size_priors(cls.tolist())[:, 2]
     large = np.isin(cls.astype(str), ["truck", "bus"])  # from a van's height to a double-decker's
     low = np.where(large, car_h, own) * lo
     high = np.where(large, big_h, own) * hi

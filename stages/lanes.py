@@ -82,6 +82,7 @@ class Detection:
     region: lg.RoadRegion
     points: tuple[np.ndarray, np.ndarray]  # ground x, y of each mask pixel
     pixels: tuple[np.ndarray, np.ndarray]  # working-scale (row, col) of those pixels
+    row_len: np.ndarray  # ground length of each mask pixel's image row, m
 
 
 def _floats(text: str, n: int, what: str) -> np.ndarray:
@@ -268,8 +269,8 @@ class Lanes(Stage):
         else:
             fits = lg.fit_lanes(gx, gy, self.fit_params, region.footprint, row_len)
         fits = self._describe(fits, rr, hls.reshape(-1, 3)[flat], ground)
-        self._last_paint = lg.pack_paint(gx, gy, row_len)
-        return Detection(mask=mask, fits=fits, region=region, points=(gx, gy), pixels=(rr + region.v0, cc))
+        return Detection(mask=mask, fits=fits, region=region, points=(gx, gy), pixels=(rr + region.v0, cc),
+                         row_len=row_len)
 
     def _describe(self, fits: list[lg.LaneFit], rows, hls_px, camera: Camera) -> list[lg.LaneFit]:
         """Colour, style, double lines, confidence; then the nearest lines per side and the
@@ -319,18 +320,17 @@ class Lanes(Stage):
         image = ctx.frame.image
         objects = ctx.objects
         boxes = objects.xyxy[objects.has("box")]
-        if self.config.track:
-            motion = self._motion(ctx)
-            carried = self._carry(motion)
-            det = self.detect(image, ctx.calib.camera, boxes, camera, carried)
+        track = self.config.track
+        motion = self._motion(ctx) if track else None
+        det = self.detect(image, ctx.calib.camera, boxes, camera, self._carry(motion) if track else None)
+        if track:
             self.tracks, self.next_id, report = lg.track_lanes(self.tracks, det.fits, self.next_id, self.track_params,
                                                                motion, self.frames)
             if self.config.memory:
-                self.paint = (self.paint + [self._last_paint])[-self.config.memory:]
+                self.paint = (self.paint + [lg.pack_paint(*det.points, det.row_len)])[-self.config.memory:]
             self.frames += 1
             self.time = ctx.frame.timestamp
         else:
-            det = self.detect(image, ctx.calib.camera, boxes, camera)
             report = [lg.track_from(f, i, f.coeffs, 1, 0) for i, f in enumerate(det.fits)]
         report = lg.end_at_vehicles(report, vehicle_footprints(objects))
         lanes = [self.lane_doc(t) for t in report]
