@@ -12,17 +12,19 @@ from twin.stage import Stage
 from .brake import Brake
 from .detect import Detect
 from .ego import Ego
+from .events import Events
 from .flow import Flow
 from .indicator import Indicator
 from .lanes import Lanes
 from .lead import Lead
 from .lift import Lift
 from .motion import Motion
+from .signs import Signs
 from .stereo import Stereo
 from .track import Track
 from .traffic_lights import TrafficLights
 
-STAGES: dict[str, type[Stage]] = {s.name: s for s in (Detect, Lift, Track, Stereo, Lanes, TrafficLights, Brake,
-                                                        Indicator, Flow, Ego, Motion, Lead)}
+STAGES: dict[str, type[Stage]] = {s.name: s for s in (Detect, Lift, Track, Stereo, Lanes, TrafficLights, Signs,
+                                                        Brake, Indicator, Flow, Ego, Motion, Lead, Events)}
 for _stage in STAGES.values():
     check_declarations(_stage)

@@ -180,19 +180,21 @@ def confirm_people(det: Objects, image: np.ndarray, second, below: float = 0.6, 
 
 def to_scene(det: Objects, width: int, height: int, margin: float = 2.0) -> dict:
     """Scene fragment of detections: the rows of ``objects`` (boxes touching the image
-    border are ``truncated``), ``traffic_lights`` and ``signs``, each keyed by its index."""
-    objects, lights, signs = [], [], []
+    border are ``truncated``) and ``traffic_lights``, each keyed by its index. Stop signs
+    are not scene rows here: the signs stage reads them (product ``coco_signs``) beside
+    its own proposals and owns ``signs``."""
+    objects, lights = [], []
     for (x1, y1, x2, y2), s, c in zip(det.xyxy.tolist(), det.score.tolist(), det.cls.tolist()):
         box = box_dict((x1, y1, x2, y2))
         score = round(min(max(s, 0.0), 1.0), 4)
         if c == "traffic_light":
             lights.append({"key": len(lights), "score": score, "box": box})
         elif c == "stop_sign":
-            signs.append({"key": len(signs), "kind": "stop", "score": score, "box": box, "text": "STOP"})
+            continue
         else:
             trunc = x1 <= margin or y1 <= margin or x2 >= width - 1 - margin or y2 >= height - 1 - margin
             objects.append({"key": len(objects), "cls": c, "score": score, "box": box, "truncated": bool(trunc)})
-    return {"objects": objects, "traffic_lights": lights, "signs": signs}
+    return {"objects": objects, "traffic_lights": lights}
 
 
 def frame_key(image_path: str | None, index: int) -> int:
@@ -257,8 +259,7 @@ class Detect(Stage):
     name = "detect"
     Config = DetectConfig
     provides = ("objects", "objects.cls", "objects.score", "objects.box", "objects.truncated",
-                "traffic_lights", "traffic_lights.score", "traffic_lights.box",
-                "signs", "signs.kind", "signs.score", "signs.box", "signs.text")
+                "traffic_lights", "traffic_lights.score", "traffic_lights.box", "coco_signs")
 
     def __init__(self, config: DetectConfig | None = None) -> None:
         super().__init__(config)
@@ -340,9 +341,11 @@ class Detect(Stage):
         h = det.xyxy[:, 3] - det.xyxy[:, 1]
         det = det[(h >= c.min_height) & (c.keep_other | (det.cls != "other"))]
         scene = to_scene(det, k.width, k.height)
+        stops = det[det.cls == "stop_sign"]
+        ctx.provide("coco_signs", stops)
         if ctx.frame.load_image is not None:
             everything = scene["objects"] + [dict(x, cls="traffic_light") for x in scene["traffic_lights"]] + \
-                [dict(x, cls="stop_sign") for x in scene["signs"]]
+                [{"cls": "stop_sign", "score": sc, "box": box_dict(b)} for b, sc in zip(stops.xyxy, stops.score)]
             ctx.debug("boxes", lambda: draw_boxes(ctx.frame.image, everything,
                                                   lambda o: f"{o['cls']} {o['score']:.2f}"))
         return scene

@@ -19,7 +19,7 @@ import numpy as np
 from twin.lifting import height_sigmas, lift_ground, lift_mounted, size_priors
 from twin.objects import rows
 from twin.stage import Context, Stage, StageConfig, option
-from twin.vocab import MOUNTING
+from twin.vocab import MOUNTING, sign_height
 
 from .draw import bev_view, draw_boxes
 
@@ -43,7 +43,7 @@ class Lift(Stage):
     name = "lift"
     Config = LiftConfig
     consumes = ("objects.box", "objects.cls")
-    uses = ("objects.truncated", "traffic_lights.box", "signs.box", "ground")  # ground: the measured road plane
+    uses = ("objects.truncated", "traffic_lights.box", "signs.box", "signs.kind", "signs.unit", "ground")  # ground: the measured road plane
     provides = ("objects.center", "objects.size", "objects.confidence", "lifted",
                 "traffic_lights.position", "signs.position")
 
@@ -65,10 +65,14 @@ class Lift(Stage):
             center=centre, size=size, confidence=conf, near_depth=list(res["near_depth"]),
             near_sigma=list(res["near_sigma"]))))
         out = {"objects": rows(objs.key, center=centre, size=size, confidence=conf)}
-        for key, mount, part in (("traffic_lights", c.light_height, MOUNTING["traffic_light"][1]),
-                                 ("signs", c.sign_height, MOUNTING["sign"][1])):
+        for key, mount in (("traffic_lights", c.light_height), ("signs", c.sign_height)):
             items = ctx.table(key)
             items = items[items.has("box")]
+            if key == "signs":  # each kind's plate height
+                part = np.array([sign_height(k or "unknown", u or "unknown")
+                                 for k, u in zip(items.column("kind"), items.column("unit"))])
+            else:
+                part = MOUNTING["traffic_light"][1]
             pos, _ = lift_mounted(cam, items.xyxy, mount, part)
             out[key] = rows(items.key, position=[_vec(p) for p in pos])
         def shown() -> list[dict]:  # the lifted rows, built only when a debug image is drawn

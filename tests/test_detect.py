@@ -20,9 +20,9 @@ def test_to_scene_routes_classes_and_flags_truncation():
     assert [o["cls"] for o in s["objects"]] == ["car", "person"]
     assert s["objects"][0]["truncated"] and not s["objects"][1]["truncated"]
     assert s["traffic_lights"][0]["box"]["x1"] == 100
-    assert s["signs"][0]["kind"] == "stop"
+    assert "signs" not in s  # stop signs go to the signs stage (product coco_signs)
     # each collection's rows are keyed by their index in it
-    assert [[x["key"] for x in s[k]] for k in ("objects", "traffic_lights", "signs")] == [[0, 1], [0], [0]]
+    assert [[x["key"] for x in s[k]] for k in ("objects", "traffic_lights")] == [[0, 1], [0]]
 
 
 @pytest.mark.parametrize("path,expected", [("/a/b/000123.png", 123), ("/x/frame_7.jpg", 7), (None, 5), ("/a/b/c.png", 5)])

@@ -5,7 +5,8 @@ from __future__ import annotations
 import pytest
 
 from twin.schema import Lead as LeadDoc
-from twin.stages.lead import LeadConfig, lane_y, lead_object
+from twin.path import lane_y
+from twin.stages.lead import LeadConfig, lead_object
 
 
 def car(key, x, y, vx=None, length=4.0, cls="car"):

@@ -74,7 +74,7 @@ def test_mounted_lights_and_signs():
     uv, _ = cam.project_ego(light)
     half = K.fy * 0.5 / 30.0  # a 1 m housing
     box = np.array([[uv[0, 0] - 6, uv[0, 1] - half, uv[0, 0] + 6, uv[0, 1] + half]])
-    pos, conf = lift_mounted(cam, box, 5.0, 1.0)
+    pos, conf_light = lift_mounted(cam, box, 5.0, 1.0)
     np.testing.assert_allclose(pos[0], light[0], atol=0.05)
     # mounted at the camera height: the plane is useless, the size cue takes over
     level = np.array([[25.0, -3.0, 1.65]])
@@ -82,7 +82,10 @@ def test_mounted_lights_and_signs():
     h = K.fy * 0.75 / 25.0
     box = np.array([[uv[0, 0] - 5, uv[0, 1] - h / 2, uv[0, 0] + 5, uv[0, 1] + h / 2]])
     pos, conf = lift_mounted(cam, box, 1.65, 0.75)
-    assert pos[0][0] == pytest.approx(25.0, rel=0.05) and conf[0] < 0.5
+    assert pos[0][0] == pytest.approx(25.0, rel=0.05) and conf[0] < conf_light[0]
+    # a wrong mounting height moves a high light less than a sign near the camera's height
+    pos, _ = lift_mounted(cam, box, 2.15, 0.75)  # the plate is at 1.65 m, 0.5 m off
+    assert pos[0][0] == pytest.approx(25.0, rel=0.15)
 
 
 def test_empty_inputs():

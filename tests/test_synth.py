@@ -290,9 +290,12 @@ def test_signs_and_pedestrian(seq):
     assert set(kinds) == {"stop", "speed_limit"}
     sl = kinds["speed_limit"]
     assert sl.unit in ("mph", "km/h") and sl.value in W.SPEED_VALUES[sl.unit]
-    assert sl.text == f"SPEED LIMIT {int(sl.value)}" and kinds["stop"].text == "STOP"
+    # km/h limits are red rings showing the figure, mph limits US plates
+    assert sl.text == (f"SPEED LIMIT {int(sl.value)}" if sl.unit == "mph" else f"{int(sl.value)}")
+    assert kinds["stop"].text == "STOP"
     for s in f.signs:
-        assert s.position[2] == pytest.approx(W.meshes.SIGN_BOTTOM + W.meshes.PLATES[s.kind][1] / 2, abs=1e-3)
+        assert s.position[2] == pytest.approx(W.meshes.SIGN_BOTTOM + W.meshes.PLATES[(s.kind, s.unit)][1] / 2,
+                                              abs=1e-3)
     img = _image(seq, 20)
     stop = kinds["stop"].box
     crop = cv2.cvtColor(img[int(stop.y1):int(stop.y2), int(stop.x1):int(stop.x2)], cv2.COLOR_BGR2YCrCb)

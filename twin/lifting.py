@@ -139,10 +139,19 @@ def lift_ground(camera: Camera, boxes: np.ndarray, sizes: np.ndarray, truncated:
     return {"center": centre, "size": sizes, "confidence": conf, "near_depth": z_near, "near_sigma": near_sigma}
 
 
-def lift_mounted(camera: Camera, boxes: np.ndarray, mount_height: float, part_height: float) -> tuple[np.ndarray, np.ndarray]:
-    """Centres ``(N, 3)`` and confidences of lights/signs: the box centre's ray meets the
-    plane ``z = mount_height``; where that is ill-conditioned (the ray runs nearly level
-    with the plane) the range comes from the part's real height instead."""
+def lift_mounted(camera: Camera, boxes: np.ndarray, mount_height: float, part_height: float | np.ndarray,
+                 mount_sigma: float = 0.4, size_sigma: float = 0.15) -> tuple[np.ndarray, np.ndarray]:
+    """Centres ``(N, 3)`` and confidences of lights/signs from two cues, each with its error:
+
+    - the box centre's ray meets the plane ``z = mount_height``: its range error is
+      ``mount_sigma`` (real mounting heights vary) over the height of that plane above the
+      camera, so the cue is sharp for a light high above and useless for a sign at the
+      camera's own height;
+    - the part's real height ``part_height`` (m, one or ``(N,)``) over the box's: its
+      range error is ``size_sigma`` of it (real plates vary), and one pixel of the box.
+
+    The range is their inverse-variance mean along the centre's ray (the size cue alone
+    where the ray misses the plane); the confidence falls with the fused relative error."""
     boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
     if len(boxes) == 0:
         return np.zeros((0, 3)), np.zeros(0)
@@ -150,13 +159,22 @@ def lift_mounted(camera: Camera, boxes: np.ndarray, mount_height: float, part_he
     centre_px = np.column_stack(((boxes[:, 0] + boxes[:, 2]) / 2, (boxes[:, 1] + boxes[:, 3]) / 2))
     pts, hit = camera.pixel_to_ground(centre_px, z=mount_height)
     rays = camera.pixel_to_ray(centre_px)
-    depth_size = k.fy * part_height / np.maximum(boxes[:, 3] - boxes[:, 1], 1.0)
+    box_h = np.maximum(boxes[:, 3] - boxes[:, 1], 1.0)
+    depth_size = k.fy * np.broadcast_to(np.asarray(part_height, np.float64), len(boxes)) / box_h
     by_size = camera.cam_to_ego(rays / rays[:, 2:3] * depth_size[:, None])
-    rng_plane = np.linalg.norm(np.where(hit[:, None], pts, 0.0)[:, :2] - camera.t[:2], axis=1)
-    # trust the plane while it gives no more than twice the size-based range
-    rng_size = np.linalg.norm(by_size[:, :2] - camera.t[:2], axis=1)
-    good = hit & (rng_plane < 2.0 * rng_size) & (rng_plane > 0.5 * rng_size)
-    return np.where(good[:, None], pts, by_size), np.where(good, 0.8, 0.3)
+    origin = camera.t[:2]
+    r_size = np.linalg.norm(by_size[:, :2] - origin, axis=1)
+    var_size = (r_size * np.hypot(size_sigma, 1.0 / box_h)) ** 2
+    r_plane = np.linalg.norm(np.where(hit[:, None], pts, 0.0)[:, :2] - origin, axis=1)
+    rise = abs(mount_height - float(camera.t[2]))
+    var_plane = np.where(hit, (r_plane * mount_sigma / max(rise, 1e-3)) ** 2, np.inf)
+    w_plane = np.where(hit, 1.0 / np.maximum(var_plane, 1e-12), 0.0)
+    w_size = 1.0 / np.maximum(var_size, 1e-12)
+    r = (w_plane * r_plane + w_size * r_size) / (w_plane + w_size)
+    centre = origin + (by_size[:, :2] - origin) * (r / np.maximum(r_size, 1e-9))[:, None]
+    z = camera.t[2] + (by_size[:, 2] - camera.t[2]) * r / np.maximum(r_size, 1e-9)
+    rel = 1.0 / np.sqrt(w_plane + w_size) / np.maximum(r, 1e-9)
+    return np.column_stack((centre, z)), np.clip(1.0 - rel / 0.5, 0.05, 1.0)
 
 
 def measurement_cov(xy: np.ndarray, origin: np.ndarray, rel_sigma: float, confidence: float = 1.0) -> np.ndarray:

@@ -39,7 +39,8 @@ LIGHT_COLORS: dict[str, RGB] = {"red": (255, 30, 30), "yellow": (255, 185, 0), "
                                 "off": (45, 45, 48), "unknown": (150, 150, 150)}
 
 SIGN_COLORS: dict[str, RGB] = {"stop": (200, 16, 30), "speed_limit": (240, 240, 240), "speed_bump": (250, 200, 40),
-                               "other": (80, 140, 220), "unknown": (150, 150, 150)}
+                               "end_of_limit": (190, 190, 190), "yield": (230, 60, 60), "no_entry": (170, 0, 20),
+                               "warning": (255, 140, 0), "other": (80, 140, 220), "unknown": (150, 150, 150)}
 
 BRAKE_LIT = (255, 20, 20)
 INDICATOR_LIT = (255, 160, 0)

@@ -26,6 +26,8 @@ PRODUCTS: dict[str, str] = {
               "face and its error, m) (stage lift)",
     "ground": "twin.products.GroundPlane: the road plane under the ego this frame (pitch, roll of the camera "
               "to it, camera height), smoothed over time; lifting, lanes and motion use it (stage ego)",
+    "coco_signs": "twin.objects.Objects: the detector's COCO stop-sign boxes and scores, which the signs stage "
+                  "classifies beside its own proposals (stage detect)",
     "shape_yaw": "dict[int, float]: heading (rad, ego frame) of vehicles from the rectangle fitted to their "
                  "stereo points seen from above, by object key (stage stereo)",
 }

@@ -17,7 +17,7 @@ from typing import Annotated, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
-SCHEMA_VERSION = "1.2"
+SCHEMA_VERSION = "1.3"
 SCHEMA_FILE = Path(__file__).with_name("scene.schema.json")
 
 Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
@@ -42,7 +42,8 @@ IndicatorState = Literal["none", "left", "right", "hazard", "unknown"]
 LaneColor = Literal["white", "yellow", "unknown"]
 LaneStyle = Literal["solid", "dashed", "double", "unknown"]
 LaneSide = Literal["ego_left", "ego_right", "other", "unknown"]
-SignKind = Literal["stop", "speed_limit", "speed_bump", "other", "unknown"]
+SignKind = Literal["stop", "speed_limit", "end_of_limit", "yield", "no_entry", "speed_bump", "warning", "other",
+                   "unknown"]
 
 
 class Model(BaseModel):
@@ -131,7 +132,7 @@ class TrafficLight(Model):
 class Sign(Model):
     track_id: int | None = None
     kind: SignKind
-    value: float | None = Field(None, description="e.g. the speed limit as printed")
+    value: float | None = Field(None, description="the speed limit as printed (in unit), for speed_limit signs")
     unit: Literal["km/h", "mph", "unknown"] = "unknown"
     text: str = Field("", description="text read on the sign")
     score: float = Field(1.0, ge=0, le=1)

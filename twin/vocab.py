@@ -38,16 +38,34 @@ HEIGHT_SIGMA: dict[str, float] = {"car": 0.08, "truck": 0.25, "bus": 0.1, "motor
                                   "person": 0.1, "cone": 0.1, "other": 0.4, "unknown": 0.4}
 #: centre height above the road (m) and the real height of the part seen (m) of things
 #: mounted on posts
-MOUNTING: dict[str, tuple[float, float]] = {"traffic_light": (5.0, 1.0), "sign": (2.2, 0.75)}
+MOUNTING: dict[str, tuple[float, float]] = {"traffic_light": (5.0, 1.0), "sign": (2.4, 0.7)}
+#: real height (m) of a sign's plate by kind, against which its box height gives the range:
+#: 600 mm rings, 750-900 mm stop octagons, 900 mm triangles (0.78 m tall) and US diamonds
+#: (30 in side, 1.07 m tall) between them; a US "SPEED LIMIT" plate (mph) is 30 in tall
+SIGN_HEIGHTS: dict[str, float] = {"stop": 0.8, "speed_limit": 0.6, "end_of_limit": 0.6, "no_entry": 0.6,
+                                  "yield": 0.78, "warning": 0.85, "speed_bump": 0.85, "other": 0.6, "unknown": 0.7}
+US_LIMIT_HEIGHT = 0.76
 
 
 def size_prior(cls: str) -> tuple[float, float, float]:
     return SIZE_PRIORS.get(cls, SIZE_PRIORS["other"])
 
 
+def sign_height(kind: str, unit: str = "unknown") -> float:
+    return US_LIMIT_HEIGHT if kind == "speed_limit" and unit == "mph" else SIGN_HEIGHTS.get(kind, SIGN_HEIGHTS["unknown"])
+
+
 def height_sigma(cls: str) -> float:
     return HEIGHT_SIGMA.get(cls, HEIGHT_SIGMA["other"])
 
+
+# ----------------------------------------------------------------------------- events
+
+#: event kinds that ask the driver to act (the viewers show them as warnings); the others
+#: (speed_limit in force) only inform
+WARNING_EVENTS: frozenset[str] = frozenset({"stop_sign_ahead", "speed_bump_ahead", "red_light_ahead",
+                                            "over_speed_limit", "pedestrian_in_path", "lead_vehicle_braking",
+                                            "forward_collision_warning"})
 
 # ----------------------------------------------------------------------------- lanes
 

@@ -57,6 +57,7 @@ import numpy as np
 
 from twin import palette
 from twin.errors import InputError
+from twin.vocab import WARNING_EVENTS
 
 from .run_folder import (FOLLOW_EYE, LABEL_LIFT, MESH_FOR_SIGN, MeshLibrary, Odometry, RunFolder, bind_address,
                          check_port, ego_lane_surface, fixture_placement, lamp_cubes, lamp_size, lane_strips,
@@ -213,6 +214,7 @@ class RecordingWriter:
         self._camera_key = None
         self._pinhole_key = None
         self._now = (0, 0.0)
+        self._events: set[tuple] = set()  # (kind, track id) of the last frame's events
         self.frames = 0
 
     # static ---------------------------------------------------------------------------
@@ -303,9 +305,14 @@ class RecordingWriter:
         self._signs(frame)
         self._debug(frame)
         self._points(frame)
-        for ev in frame.events:
-            where = f" ({ev.distance:.1f} m)" if ev.distance is not None else ""
-            rec.log("events", rr.TextLog(f"{ev.kind}: {ev.message}{where}", level="INFO"))
+        now = set()
+        for ev in frame.events:  # logged when it starts, so the log reads as a timeline of events
+            key = (ev.kind, ev.track_id)
+            now.add(key)
+            if key not in self._events:
+                level = "WARN" if ev.kind in WARNING_EVENTS else "INFO"
+                rec.log("events", rr.TextLog(f"{ev.kind}: {ev.message}", level=level))
+        self._events = now
         self.frames += 1
         self._end_frame()
 

@@ -770,9 +770,7 @@ def sign_label(sign) -> str:
         return f"speed limit {v}{unit}"
     if sign.kind == "stop":
         return "STOP"
-    if sign.kind == "speed_bump":
-        return "speed bump"
-    return sign.text or sign.kind
+    return sign.text or sign.kind.replace("_", " ")
 
 
 def object_info(obj: Object) -> str:

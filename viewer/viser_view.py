@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from twin import palette
-from twin.vocab import MOTOR_VEHICLES
+from twin.vocab import MOTOR_VEHICLES, WARNING_EVENTS
 
 from .run_folder import (FOLLOW_EYE, LABEL_LIFT, LAMP_SLOTS, MESH_FOR_CLASS, MESH_FOR_SIGN, EgoPose, MeshLibrary,
                          RunFolder, bind_address, check_port, ego_lane_surface, ego_poses, fixture_placement,
@@ -183,6 +183,7 @@ class ViserTwin:
     def _build_gui(self, camera_image: bool) -> None:
         gui = self.server.gui
         n = len(self.frames)
+        self.banner = gui.add_markdown("")  # the frame's warnings, above everything
         with gui.add_folder("Playback"):
             self.play_button = gui.add_button("Play", icon=None)
             self.slider = gui.add_slider("Frame", min=0, max=max(0, n - 1), step=1, initial_value=0)
@@ -611,6 +612,7 @@ class ViserTwin:
         ego = frame.ego
         speed = f"{ego.speed:.1f} m/s" if ego.speed is not None else "–"
         events = "".join(f"\n- {e.kind}: {e.message}" for e in frame.events)
+        self.banner.content = "  \n".join(f"**⚠ {e.message}**" for e in frame.events if e.kind in WARNING_EVENTS)
         self.info.content = (f"**frame {frame.index}** ({i + 1}/{len(self.frames)}) · t = {frame.timestamp:.2f} s  \n"
                              f"ego {speed} · {len(frame.objects)} objects · {len(frame.lanes)} lanes · "
                              f"{len(frame.traffic_lights)} lights · {len(frame.signs)} signs  \n"

@@ -19,6 +19,8 @@ EVALUATIONS: dict[str, str] = {
     "lane-stability": "twin.eval.lane_stability",
     "traffic-lights": "twin.eval.lights",
     "lights": "twin.eval.lights",
+    "signs": "twin.eval.signs",
+    "events": "twin.eval.events",
 }
 """Evaluation name -> module path."""
 

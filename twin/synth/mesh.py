@@ -338,17 +338,20 @@ def traffic_light_mesh(reach: float) -> Mesh:
 
 
 SIGN_BOTTOM = 2.0  # m, lower edge of the plates
-PLATES = {"stop": (0.9, 0.9), "speed_limit": (0.6, 0.75)}  # width, height
+#: width, height (m) of the plates: the stop octagon, the km/h ring, the US limit plate, the
+#: EU bump triangle (0.9 m side) and the US bump diamond
+PLATES = {("stop", "unknown"): (0.9, 0.9), ("speed_limit", "km/h"): (0.6, 0.6), ("speed_limit", "mph"): (0.6, 0.75),
+          ("speed_bump", "km/h"): (0.9, 0.78), ("speed_bump", "mph"): (0.9, 0.9)}
 
 
 def texture_key(kind: str, value: int | None, unit: str) -> str:
-    return "stop" if kind == "stop" else f"speed_limit:{value}:{unit}"
+    return f"{kind}:{value if value is not None else ''}:{unit}"
 
 
 @lru_cache(maxsize=32)
 def sign_mesh(kind: str, value: int | None, unit: str) -> Mesh:
     """Post at the model origin, plate facing -x."""
-    w, h = PLATES[kind]
+    w, h = PLATES[(kind, unit)]
     m = MeshBuilder()
     m.box(-0.03, 0.03, -0.03, 0.03, 0.0, SIGN_BOTTOM + h - 0.05, (140, 142, 145), group="pole")
     x = -0.05

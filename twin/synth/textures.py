@@ -15,6 +15,8 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
+from .sign_art import draw
+
 
 def periodic_noise(rng: np.random.Generator, size: int, beta: float) -> np.ndarray:
     """Tileable ``size`` x ``size`` noise with a 1/f^beta spectrum, zero mean, unit std."""
@@ -108,67 +110,32 @@ class RipSampler:
 # ----------------------------------------------------------------------------- sign plates
 
 
-def _octagon(cx: float, cy: float, half: float) -> np.ndarray:
-    r = half / math.cos(math.pi / 8)
-    a = math.pi / 8 + np.arange(8) * math.pi / 4
-    return np.column_stack((cx + r * np.cos(a), cy + r * np.sin(a)))
-
-
-def _fit_text(img, text, center, max_w, max_h, color, font=cv2.FONT_HERSHEY_DUPLEX, weight=0.12):
-    (tw, th), _ = cv2.getTextSize(text, font, 1.0, 1)
-    scale = min(max_w / tw, max_h / th)
-    thick = max(1, round(weight * th * scale))
-    (tw, th), _ = cv2.getTextSize(text, font, scale, thick)
-    org = (round(center[0] - tw / 2), round(center[1] + th / 2))
-    cv2.putText(img, text, org, font, scale, color, thick, cv2.LINE_AA)
+def art_class(kind: str, value: int | None, unit: str) -> str:
+    """The :data:`twin.synth.sign_art.SIGN_CLASSES` name a sign of the world is drawn as:
+    km/h limits as red rings, mph limits as US plates, bumps as the EU triangle or the US
+    diamond."""
+    if kind == "speed_limit":
+        return f"us_limit_{value}" if unit == "mph" else f"limit_{value}"
+    if kind == "speed_bump":
+        return "us_bump" if unit == "mph" else "bump"
+    return kind
 
 
 def _render_plate(kind: str, value: int | None, unit: str, width: int) -> tuple[np.ndarray, np.ndarray]:
-    """BGR plate image and alpha (float32 0..1) at ``width`` px (drawn at 4x, area-downsampled)."""
-    ss = 4
-    if kind == "stop":
-        W = H = width * ss
-        img = np.zeros((H, W, 3), np.uint8)
-        alpha = np.zeros((H, W), np.uint8)
-        c = (W - 1) / 2
-        outer = _octagon(c, c, W / 2 - 0.5)
-        cv2.fillConvexPoly(alpha, np.round(outer).astype(np.int32), 255, cv2.LINE_AA)
-        cv2.fillConvexPoly(img, np.round(outer).astype(np.int32), (235, 235, 235), cv2.LINE_AA)
-        inner = _octagon(c, c, W / 2 * 0.9)
-        cv2.fillConvexPoly(img, np.round(inner).astype(np.int32), (38, 30, 190), cv2.LINE_AA)
-        _fit_text(img, "STOP", (c, c), W * 0.72, H * 0.3, (240, 240, 240), weight=0.16)
-    else:
-        W = width * ss
-        H = round(W * 1.25)
-        img = np.full((H, W, 3), 240, np.uint8)
-        alpha = np.full((H, W), 255, np.uint8)
-        b = round(W * 0.05)
-        cv2.rectangle(img, (b, b), (W - 1 - b, H - 1 - b), (20, 20, 20), max(1, round(W * 0.035)), cv2.LINE_AA)
-        _fit_text(img, "SPEED", (W / 2, H * 0.17), W * 0.7, H * 0.1, (20, 20, 20), font=cv2.FONT_HERSHEY_SIMPLEX,
-                  weight=0.15)
-        _fit_text(img, "LIMIT", (W / 2, H * 0.32), W * 0.62, H * 0.1, (20, 20, 20), font=cv2.FONT_HERSHEY_SIMPLEX,
-                  weight=0.15)
-        big_h = H * (0.36 if unit == "km/h" else 0.42)
-        _fit_text(img, str(value), (W / 2, H * (0.6 if unit == "km/h" else 0.66)), W * 0.8, big_h, (15, 15, 15),
-                  font=cv2.FONT_HERSHEY_SIMPLEX, weight=0.17)
-        if unit == "km/h":
-            _fit_text(img, "km/h", (W / 2, H * 0.85), W * 0.4, H * 0.07, (20, 20, 20),
-                      font=cv2.FONT_HERSHEY_SIMPLEX, weight=0.15)
-    size = (W // ss, H // ss)
-    img = cv2.resize(img, size, interpolation=cv2.INTER_AREA)
-    a = cv2.resize(alpha, size, interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
-    return img, a
+    """BGR plate image and alpha (float32 0..1), cropped to the sign's outline, ``width`` px wide."""
+    img, a = draw(art_class(kind, value, unit), 4 * width, rng=np.random.default_rng(0))
+    cols, rows = np.flatnonzero(a.max(axis=0) > 0.01), np.flatnonzero(a.max(axis=1) > 0.01)
+    img, a = img[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1], a[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1]
+    size = (width, max(1, round(width * img.shape[0] / img.shape[1])))
+    return cv2.resize(img, size, interpolation=cv2.INTER_AREA), cv2.resize(a, size, interpolation=cv2.INTER_AREA)
 
 
 class PlateTexture:
     """Mip chain of a sign plate; :meth:`level` picks the one nearest the drawn size."""
 
     def __init__(self, key: str):
-        parts = key.split(":")
-        kind = parts[0]
-        value = int(parts[1]) if len(parts) > 1 else None
-        unit = parts[2] if len(parts) > 2 else "unknown"
-        self.mips = [_render_plate(kind, value, unit, w) for w in (256, 128, 64, 32, 16, 8)]
+        kind, value, unit = key.split(":")
+        self.mips = [_render_plate(kind, int(value) if value else None, unit, w) for w in (256, 128, 64, 32, 16, 8)]
 
     def level(self, width_px: float) -> tuple[np.ndarray, np.ndarray]:
         for img, a in reversed(self.mips):

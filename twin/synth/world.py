@@ -30,6 +30,7 @@ from ..calib import Calibration
 from ..geometry import Camera, Intrinsics, rot_z, transform
 from ..vocab import DASH_LENGTH, DASH_PERIOD
 from . import mesh as meshes
+from .sign_art import sign_text
 
 GENERATOR_VERSION = "1.0.0"
 FPS = 10.0
@@ -51,7 +52,7 @@ LIGHT_POLE_D = -5.0
 
 BLOCK = 150.0  # the roadside furniture repeats every BLOCK metres
 PARK_SLOTS = (8.0, 20.5, 80.0, 92.5, 105.0, 117.5, 130.0, 142.5)
-SPEED_SIGN_AT, PED_AT, STOP_SIGN_AT, LIGHT_AT = 38.0, 44.0, 54.0, 70.0
+SPEED_SIGN_AT, PED_AT, STOP_SIGN_AT, LIGHT_AT, BUMP_SIGN_AT = 38.0, 44.0, 54.0, 70.0, 110.0
 LIGHT_CYCLE = (("red", 4.0), ("green", 4.0), ("yellow", 1.5))
 BLINK_HZ = 1.5
 
@@ -255,7 +256,7 @@ class LightSpec:
 class SignSpec:
     track_id: int
     s: float
-    kind: str  # stop / speed_limit
+    kind: str  # stop / speed_limit / speed_bump
     value: int | None
     unit: str
 
@@ -384,6 +385,7 @@ class Scenario:
         items.append(SignSpec(tid + 20, base + SPEED_SIGN_AT + (0 if b == 0 else j1), "speed_limit",
                               value, self.unit))
         items.append(SignSpec(tid + 21, base + STOP_SIGN_AT + (0 if b == 0 else j2), "stop", None, "unknown"))
+        items.append(SignSpec(tid + 22, base + BUMP_SIGN_AT, "speed_bump", None, self.unit))
         phase = 3.5 if b == 0 else 3.5 + rng.uniform(-1.0, 1.0)
         items.append(LightSpec(tid + 30, base + LIGHT_AT, t_ref, phase))
         mode = 0 if b == 0 else int(rng.integers(3))  # 0 walking along, 1 towards the ego, 2 standing
@@ -568,7 +570,7 @@ class Scenario:
                 lights.append(schema.TrafficLight(track_id=inst.track_id, score=1.0, box=b2d, position=pos,
                                                   state=info["state"], arrow="none", facing="front"))
             else:
-                text = "STOP" if info["kind"] == "stop" else f"SPEED LIMIT {info['value']}"
+                text = sign_text(info["kind"], info["value"], info["unit"])
                 signs.append(schema.Sign(track_id=inst.track_id, kind=info["kind"],
                                          value=None if info["value"] is None else float(info["value"]),
                                          unit=info["unit"], text=text, score=1.0, box=b2d, position=pos))

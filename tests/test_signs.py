@@ -1,0 +1,254 @@
+"""The signs stage: proposals, the bundled classifier on drawn signs, the track vote, and
+the GTSDB/GTSRB evaluations (real data where ../shared/data has it)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from tests.conftest import data_path
+from twin.stages.sign_proposals import colour_masks, crops, grown, joined_pieces, outlines, propose, refine, white_plates
+from twin.stages.signs import SignTracker, Signs, one_per_sign
+from twin.stages.sign_proposals import PAINT, PLATE
+from twin.synth.sign_art import SIGN_CLASSES, Style, draw, sign_text
+
+
+#: the narrow bold face of real plates where the machine has it (Hershey otherwise)
+FONT = "/usr/share/fonts/truetype/dejavu/DejaVuSansCondensed-Bold.ttf"
+
+
+def scene_with(name: str, size: int, at: tuple[int, int], shape=(360, 640), seed: int = 0) -> np.ndarray:
+    """A grey street-ish image with the sign ``name`` pasted at ``at`` (top-left), ``size`` px."""
+    rng = np.random.default_rng(seed)
+    img = np.clip(rng.normal(110, 12, (*shape, 3)), 0, 255).astype(np.uint8)
+    style = Style(font=FONT) if Path(FONT).is_file() and importlib.util.find_spec("PIL") else Style()
+    plate, a = draw(name, size, style, rng=np.random.default_rng(1))
+    x, y = at
+    roi = img[y:y + size, x:x + size].astype(np.float32)
+    img[y:y + size, x:x + size] = (plate * a[..., None] + roi * (1 - a[..., None])).astype(np.uint8)
+    return img
+
+
+def test_every_class_but_background_has_artwork():
+    for name in SIGN_CLASSES:
+        if name == "background":
+            with pytest.raises(ValueError):
+                draw(name, 32)
+            continue
+        img, a = draw(name, 48, Style(), np.random.default_rng(0), end_value=80)
+        assert img.shape == (48, 48, 3) and a.shape == (48, 48)
+        assert 0.4 < a.mean() <= 1.0, name  # the outline fills most of its square
+
+
+def test_sign_text():
+    assert sign_text("stop", None, "unknown") == "STOP"
+    assert sign_text("speed_limit", 50.0, "km/h") == "50"
+    assert sign_text("speed_limit", 35.0, "mph") == "SPEED LIMIT 35"
+    assert sign_text("warning", None, "unknown") == ""
+
+
+def test_colour_masks_shape_check():
+    with pytest.raises(ValueError, match="BGR uint8"):
+        colour_masks(np.zeros((10, 10), np.uint8))
+
+
+def test_colour_masks_pick_the_sign_colours():
+    img = np.full((10, 30, 3), 120, np.uint8)
+    img[:, :10] = (40, 30, 200)  # red
+    img[:, 10:20] = (160, 80, 20)  # blue
+    img[:, 20:] = (20, 190, 240)  # yellow
+    m = colour_masks(img)
+    assert m["red"][:, :10].all() and not m["red"][:, 10:].any()
+    assert m["blue"][:, 10:20].all() and not m["blue"][:, :10].any() and not m["blue"][:, 20:].any()
+    assert m["yellow"][:, 20:].all() and not m["yellow"][:, :20].any()
+
+
+@pytest.mark.parametrize("name", ["limit_50", "stop", "no_entry", "yield", "mandatory", "warning"])
+def test_a_drawn_sign_is_proposed_with_its_box(name):
+    img = scene_with(name, 40, (300, 100))
+    boxes, family = propose(img)
+    assert (family == PAINT).all()
+    truth = np.array([[300, 100, 340, 140]], float)
+    from twin.objects import box_iou
+
+    assert len(boxes) and box_iou(truth, boxes).max() > 0.6, name
+
+
+def test_holes_find_a_ring_that_touches_other_paint():
+    mask = np.zeros((50, 50), np.uint8)  # at 1/POOL resolution
+    cv2.circle(mask, (25, 25), 10, 255, 2)
+    mask[34:, 20:30] = 255  # red paint below the ring, touching it: one outline
+    _, _, inner = outlines(mask)
+    boxes = grown(inner, 10, 300)
+    ring = np.array([[30, 30, 70, 70]], float)
+    from twin.objects import box_iou
+
+    assert box_iou(ring, boxes).max() > 0.7
+
+
+def test_joined_pieces_restore_a_disc_cut_by_its_bar():
+    top, bottom = np.array([[10, 10, 50, 26]], float), np.array([[11, 34, 49, 50]], float)
+    u, _ = joined_pieces(np.vstack((top, bottom)), np.array([500.0, 500.0]), 12)
+    assert np.allclose(u, [[10, 10, 50, 50]])
+
+
+def test_refine_traces_the_box_at_full_resolution():
+    img = scene_with("limit_50", 21, (301, 101))
+    assert np.allclose(refine(img, np.array([300.0, 100, 324, 122])), [301, 101, 322, 122], atol=1)
+
+
+def test_white_plates_need_writing():
+    img = np.full((200, 200, 3), 60, np.uint8)
+    img[20:80, 20:68] = 230  # a blank white panel: no writing, no plate
+    plate, a = draw("us_limit_45", 64, rng=np.random.default_rng(0))
+    img[100:164, 120:184] = (plate * a[..., None] + img[100:164, 120:184] * (1 - a[..., None])).astype(np.uint8)
+    small = cv2.resize(img, (100, 100), interpolation=cv2.INTER_AREA)
+    boxes = white_plates(small, 12, 300)
+    assert len(boxes) == 1 and boxes[0][0] >= 120 and boxes[0][1] >= 100
+
+
+def test_crops_repeat_the_edge_outside_the_image():
+    img = np.zeros((20, 20, 3), np.uint8)
+    img[:, :10] = 200
+    c = crops(img, np.array([[-5, 0, 5, 10]]), size=8, pad=0.0)
+    assert c.shape == (1, 3, 8, 8) and c.dtype == np.float32
+    assert (c[0] == 200).all()  # left of the image is the repeated left column
+
+
+def test_one_per_sign_keeps_the_best_of_overlapping_boxes():
+    boxes = np.array([[0, 0, 10, 10], [1, 1, 11, 11], [2, 2, 7, 7], [30, 30, 40, 40]], float)
+    keep = one_per_sign(boxes, np.array([0.7, 0.9, 0.8, 0.5]), 0.3)
+    assert keep.tolist() == [1, 3]  # 0 overlaps 1, 2 lies inside it
+
+
+def test_track_vote_outlasts_one_bad_look():
+    t = SignTracker(0.2, 2)
+    box = np.array([[10, 10, 30, 30]], float)
+    good, bad = np.array([[0.05, 0.9, 0.05]]), np.array([[0.05, 0.3, 0.65]])
+    ids = [t.update(box + i, p)[0] for i, p in enumerate([good, good, bad])]
+    assert len({x.id for x in ids}) == 1
+    assert ids[-1].votes.argmax() == 1 and ids[-1].looks == 3
+    t.update(np.zeros((0, 4)), np.zeros((0, 3)))
+    t.update(np.zeros((0, 4)), np.zeros((0, 3)))
+    t.update(np.zeros((0, 4)), np.zeros((0, 3)))
+    assert not t.tracks  # dropped after max_age misses
+    assert t.update(box, good)[0].id == 2  # ids are not reused
+
+
+@pytest.mark.parametrize("name,kind,value", [("limit_30", "speed_limit", 30.0), ("limit_80", "speed_limit", 80.0),
+                                             ("stop", "stop", None), ("no_entry", "no_entry", None),
+                                             ("yield", "yield", None), ("us_limit_45", "speed_limit", 45.0)])
+def test_bundled_classifier_reads_drawn_signs_in_a_scene(name, kind, value):
+    stage = Signs()
+    img = scene_with(name, 48, (400, 60), seed=3)
+    boxes, probs, _, _ = stage.find(img)
+    assert len(boxes) >= 1
+    from twin.stages.signs import describe
+
+    best, _, _ = stage.net.decide(probs[:1])
+    d = describe(stage.net.classes[int(best[0])], stage.net.kinds)
+    assert (d["kind"], d["value"]) == (kind, value)
+
+
+def test_what_found_a_proposal_bounds_its_class():
+    net = Signs().net
+    k = len(net.classes)
+    p = np.full((2, k), 1.0 / k, np.float32)
+    out = net.allowed(p, np.array([PAINT, PLATE]))
+    us = np.array([n.startswith("us_limit") or n == "us_plate" for n in net.classes])
+    assert (out[0, us] == 0).all() and (out[1, ~us & (np.arange(k) != net.background)] == 0).all()
+    np.testing.assert_allclose(out.sum(axis=1), 1.0, rtol=1e-5)  # the excluded share went to the background
+
+
+def test_the_detector_is_a_second_witness_of_stop():
+    net = Signs().net
+    k = len(net.classes)
+    p = np.full((2, k), 1.0 / k, np.float32)
+    out = net.with_detector(p, np.array([0.0, 0.6]))
+    i = net.classes.index("stop")
+    np.testing.assert_allclose(out[0], p[0], rtol=1e-5)
+    assert out[1, i] == pytest.approx(1 - (1 - 1 / k) * 0.4, rel=1e-5)
+    np.testing.assert_allclose(out.sum(axis=1), 1.0, rtol=1e-5)
+
+
+def test_a_proposal_where_one_was_a_frame_ago_keeps_its_class_for_refresh_frames():
+    stage = Signs()
+    img = scene_with("limit_50", 48, (400, 60), seed=3)
+    *_, looks = stage.find(img)
+    assert (looks.age == 0).all()
+    ages = []
+    for _ in range(5):
+        *_, looks = stage.find(img, known=looks)
+        ages.append(int(looks.age.max()))
+    assert ages == [1, 2, 3, 0, 1]  # read again after refresh (3) frames
+
+
+def test_stage_process_writes_tracked_signs(tmp_path):
+    from twin.calib import Calibration
+    from twin.geometry import Camera, Intrinsics, mounting_rotation, transform
+    from twin.stage import Context, FrameInput
+
+    cam = Camera(Intrinsics(500.0, 500.0, 320.0, 180.0, 640, 360), transform(mounting_rotation(0, 0, 0), [0, 0, 1.5]))
+    stage = Signs()
+    out = []
+    for i in range(3):
+        img = scene_with("limit_50", 44 + 2 * i, (420 + 3 * i, 60), seed=i)
+        frame = FrameInput(i, i * 0.1, Calibration(cam), load_image=lambda img=img: img)
+        out.append(stage.process(Context(frame, None, {}))["signs"])
+    assert all(len(s) == 1 for s in out)
+    assert len({s[0]["track_id"] for s in out}) == 1
+    s = out[-1][0]
+    assert (s["kind"], s["value"], s["unit"], s["text"]) == ("speed_limit", 50.0, "km/h", "50")
+
+
+def test_eval_signs_reads_layouts(tmp_path):
+    from twin.errors import InputError
+    from twin.eval.signs import kind_of, match, read_gtsdb, read_gtsrb
+
+    (tmp_path / "gt.txt").write_text("00001.ppm;10;20;29;39;14\n00001.ppm;50;20;69;39;2\n")
+    gt = read_gtsdb(tmp_path / "gt.txt")
+    assert np.allclose(gt["00001"][0][0], [10, 20, 30, 40]) and gt["00001"][1][1] == 2
+    assert (kind_of(14), kind_of(2), kind_of(6), kind_of(22), kind_of(38)) == \
+        ("stop", "speed_limit", "end_of_limit", "speed_bump", "other")
+    m = match(np.array([[11, 21, 30, 40], [100, 100, 120, 120]], float), gt["00001"], 0.5)
+    assert m["pairs"] == [(0, 0)] and m["unmatched"] == [1]
+    (tmp_path / "bad.txt").write_text("x;1;2\n")
+    with pytest.raises(InputError, match="bad.txt:1"):
+        read_gtsdb(tmp_path / "bad.txt")
+    (tmp_path / "gt.csv").write_text("Filename;Width;Height;Roi.X1;Roi.Y1;Roi.X2;Roi.Y2;ClassId\na.ppm;30;30;3;3;26;26;1\n")
+    rows = read_gtsrb(tmp_path / "gt.csv")
+    assert rows[0][0] == "a.ppm" and rows[0][2] == 1 and np.allclose(rows[0][1], [3, 3, 27, 27])
+
+
+def _eval(*args: str) -> tuple[int, str, str]:
+    r = subprocess.run([sys.executable, "-m", "twin", "eval", "signs", *args, "--quiet"], capture_output=True,
+                       text=True, timeout=900)
+    return r.returncode, r.stdout, r.stderr
+
+
+def test_eval_signs_refuses_a_folder_without_labels(tmp_path):
+    rc, _, err = _eval(str(tmp_path))
+    assert rc != 0 and "neither gt.txt" in err and "Traceback" not in err
+
+
+def test_eval_gtsrb_on_real_crops():
+    rc, out, err = _eval(str(data_path("gtsrb")))
+    assert rc == 0, err
+    m = json.loads(out.strip().splitlines()[-1])
+    # measured 2026-12-17 with the bundled model: accuracy 0.667, kind accuracy 0.905
+    assert m["crops"] >= 42 and m["accuracy"] >= 0.6 and m["kind_accuracy"] >= 0.85
+
+
+def test_eval_gtsdb_on_real_frames():
+    rc, out, err = _eval(str(data_path("gtsdb")))
+    assert rc == 0, err
+    m = json.loads(out.strip().splitlines()[-1])
+    # measured 2026-12-17: recall 0.39, precision 0.81, stop 0.53, speed limits 0.65 (value 0.73)
+    assert m["frames"] >= 38 and m["stop_recall"] >= 0.45 and m["precision"] >= 0.7 and m["speed_limit_recall"] >= 0.5
