@@ -144,6 +144,17 @@ def limit_in_force(signs: list[dict], limit: dict | None, c: EventsConfig) -> di
     return limit
 
 
+def present(scene: dict) -> set[str]:
+    """Event keys whose cause is in view this frame in any state (a light gone green, a
+    person out of the path): an event whose cause is seen but no longer triggers ends
+    at once instead of being held."""
+    keys = {f"red_light_ahead:{tl.get('track_id')}" for tl in scene.get("traffic_lights") or []}
+    keys |= {f"pedestrian_in_path:{o.get('track_id')}" for o in scene.get("objects") or [] if o.get("cls") == "person"}
+    kind = {"stop": "stop_sign_ahead", "speed_bump": "speed_bump_ahead"}
+    keys |= {f"{kind[s['kind']]}:{s.get('track_id')}" for s in scene.get("signs") or [] if s.get("kind") in kind}
+    return keys
+
+
 def same_cause(held: dict, now: Held) -> bool:
     """Whether an event on this frame is a held one's cause under a new id (a sign whose
     track broke): the same kind at about the distance the held one was carried to."""
@@ -174,7 +185,7 @@ class EventLatch:
         self.limit = limit_in_force(scene.get("signs") or [], self.limit, c)
         fresh = {e["key"]: e for e in causes(scene, self.limit, c)}
         kept = {e["key"]: e for e in causes(scene, self.limit, c, 1.0 + c.release)}
-        seen = {e["key"] for e in causes(scene, self.limit, c, math.inf)}  # present at any distance
+        seen = present(scene) | {e["key"] for e in causes(scene, self.limit, c, math.inf)}
         speed = (scene.get("ego") or {}).get("speed") or 0.0
         nxt: dict[str, Held] = {}
         for key, e in fresh.items():

@@ -106,3 +106,11 @@ def test_eval_events_runs_the_pipeline_against_the_rules_on_the_truth():
     # the first stop sign comes within 40 m in these frames; the limit is in force from the first sign
     assert m["stop_sign_ahead_true"] > 0 and m["speed_limit_true"] > 0
     assert m["event_recall"] >= 0.7 and m["event_precision"] >= 0.7 and m["distance_err_median"] <= 0.15
+
+
+def test_a_light_that_turns_green_ends_its_event_at_once():
+    latch = EventLatch()
+    light = lambda state: {"traffic_lights": [{"state": state, "facing": "front", "position": [30.0, 2.0, 5.0],  # noqa: E731
+                                               "track_id": 3}], "ego": {"speed": 5.0}}
+    got = [kinds(latch.step(light(st), 0.1, C)) for st in ("red", "green", "red")]
+    assert got == [["red_light_ahead"], [], ["red_light_ahead"]]
