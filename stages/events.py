@@ -31,7 +31,6 @@ track_id), sorted by kind then distance.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -185,7 +184,7 @@ class EventLatch:
         self.limit = limit_in_force(scene.get("signs") or [], self.limit, c)
         fresh = {e["key"]: e for e in causes(scene, self.limit, c)}
         kept = {e["key"]: e for e in causes(scene, self.limit, c, 1.0 + c.release)}
-        seen = present(scene) | {e["key"] for e in causes(scene, self.limit, c, math.inf)}
+        seen = present(scene)
         speed = (scene.get("ego") or {}).get("speed") or 0.0
         nxt: dict[str, Held] = {}
         for key, e in fresh.items():

@@ -145,7 +145,7 @@ def white_plates(small: np.ndarray, min_px: int, max_px: int, level: int = 150, 
 
 
 #: what found a proposal: sign paint (red, blue, yellow), a white plate with writing, the
-#: detector's COCO stop signs; it bounds what the proposal can be (:data:`FAMILY_CLASSES`)
+#: detector's COCO stop signs; it bounds what the proposal can be (``SignClassifier.allowed``)
 PAINT, PLATE, DETECTOR = 0, 1, 2
 
 

@@ -1,8 +1,8 @@
 """Signs stage: find traffic signs, tell their kind and value, follow them across frames.
 
-1. **Proposals** (:mod:`twin.stages.sign_proposals`): the components of the red, blue
-   and yellow sign paint, the holes inside red rings and triangles, and the detector's
-   COCO stop signs (product ``coco_signs``); where the camera is calibrated, only those
+1. **Proposals** (:mod:`twin.stages.sign_proposals`): the outlines of the red, blue
+   and yellow sign paint, the holes inside red rings and triangles, white plates with
+   writing, and the detector's COCO stop signs (product ``coco_signs``); where the camera is calibrated, only those
    whose centre is no more than ``below_horizon`` of the image height under the horizon
    (signs stand above the road; tail lamps and paint on the road lie below it).
 2. **Classification**: the bundled CNN (``assets/models/signs-cnn.onnx``, trained by
@@ -14,18 +14,20 @@
    ``kind``, ``value``, ``unit`` and ``text``. What found a proposal bounds what it can
    be: paint holds no US white plate, a white plate with writing nothing else (the
    excluded classes' probability goes to the background); on a detector's stop sign the
-   detector's score is a second witness of "stop" (noisy-OR). In a video most proposals are where they
-   were a frame ago (façades, parked cars, the signs themselves): one that overlaps a
-   proposal of the last frame by ``reuse_iou`` takes over its probabilities, for at most
-   ``refresh`` frames before it is read again, so the classifier runs on what is new.
+   detector's score is a second witness of "stop" (noisy-OR). In a video most proposals
+   are where they were a frame ago (façades, parked cars, the signs themselves): one that
+   overlaps a proposal of the last frame by ``reuse_iou`` takes over its probabilities,
+   for at most ``refresh`` frames before it is read again, so the classifier runs on what
+   is new.
 3. **One box per sign**: a proposal is a sign when the probability of its most likely
    kind (the classes of that kind summed) beats the background's and reaches
    ``min_score``; of overlapping ones the best is kept, its box traced again at full
    resolution (:func:`~twin.stages.sign_proposals.refine`: the range comes from its
    height). The value is the most likely class within the kind.
-4. **Tracks** (:class:`SignTracker`): boxes join the previous frames' signs by overlap;
-   each track sums the class probabilities of its crops, so its kind and value are a
-   vote over every look at it and one blurred frame does not flip a 50 to an 80.
+4. **Tracks** (:class:`SignTracker`): boxes join the previous frames' signs by overlap
+   with each track's predicted box, else by centre distance; each track sums the class
+   probabilities of its crops, so its kind and value are a vote over every look at it
+   and one blurred frame does not flip a 50 to an 80.
 
 Output: ``{"signs": [...]}`` (:class:`twin.schema.Sign`) with ``track_id``, ``kind``,
 ``value``, ``unit``, ``text``, ``score``, ``box``; the lift stage adds ``position``.
@@ -42,10 +44,11 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from twin.errors import InputError
-from twin.objects import box_containment, box_dict, box_iou
+from twin.objects import box_dict, box_iou
 from twin.stage import Context, Stage, StageConfig, option
 from twin.synth.sign_art import sign_text
 
+from .detectors.nanodet import nms_per_class, open_checked
 from .sign_proposals import DETECTOR, PAINT, PLATE, crops, propose, refine
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "assets" / "models" / "signs-cnn.onnx"
@@ -75,8 +78,6 @@ class SignClassifier:
     """The ONNX sign classifier: crops ``(N, 3, S, S)`` BGR 0..255 -> probabilities ``(N, K)``."""
 
     def __init__(self, path: str | Path, threads: int = 2) -> None:
-        from .detectors.nanodet import open_checked
-
         try:
             self.session, meta = open_checked(path, threads)
         except (FileNotFoundError, ValueError) as e:
@@ -89,15 +90,15 @@ class SignClassifier:
         #: (K classes, kinds) 0/1: which kind each class is (background in none)
         self.kind_of = np.array([[self.kinds[n]["kind"] == k and n != "background" for k in kinds]
                                  for n in self.classes], np.float32)
-        self.kind_names = kinds
+        #: the US white-plate classes: what a white-plate proposal can be, and a paint one cannot
+        self.plate = np.array([n.startswith("us_limit") or n == "us_plate" for n in self.classes])
 
     def allowed(self, probs: np.ndarray, family: np.ndarray) -> np.ndarray:
         """``probs (N, K)`` with the classes a proposal of its ``family (N,)`` cannot be
         taken out (their share goes to the background): a box around red, blue or yellow
         paint holds no US white plate, a white plate with writing only one."""
         out = probs.copy()
-        plate = np.array([n.startswith("us_limit") or n == "us_plate" for n in self.classes])
-        for fam, banned in ((PAINT, plate), (PLATE, ~plate)):
+        for fam, banned in ((PAINT, self.plate), (PLATE, ~self.plate)):
             rows = family == fam
             ban = banned.copy()
             ban[self.background] = False
@@ -135,15 +136,8 @@ class SignClassifier:
 
 def one_per_sign(boxes: np.ndarray, score: np.ndarray, overlap: float) -> np.ndarray:
     """Indices of the boxes kept, best first: a box overlapping a better one (IoU above
-    ``overlap``, or lying mostly inside it) is the same sign."""
-    order = np.argsort(-score, kind="stable")
-    iou, inside = box_iou(boxes, boxes), box_containment(boxes, boxes)
-    keep: list[int] = []
-    for i in order:
-        if all(iou[i, j] <= overlap and inside[i, j] <= min(2 * overlap, 0.9) and inside[j, i] <= min(2 * overlap, 0.9)
-               for j in keep):
-            keep.append(int(i))
-    return np.array(keep, np.int64)
+    ``overlap``, or lying mostly inside it or around it) is the same sign."""
+    return nms_per_class(boxes, score, np.zeros(len(boxes), np.int64), overlap, containment=min(2 * overlap, 0.9))
 
 
 @dataclass
@@ -185,8 +179,8 @@ class SignTracker:
             pred = np.array([t.predicted() for t in self.tracks])
             iou = box_iou(boxes, pred)
             size = np.maximum(pred[:, 2] - pred[:, 0], pred[:, 3] - pred[:, 1])
-            gap = np.linalg.norm(((boxes[:, None, :2] + boxes[:, None, 2:]) - (pred[None, :, :2] + pred[None, :, 2:])) / 2,
-                                 axis=2)
+            centre, pred_centre = (boxes[:, :2] + boxes[:, 2:]) / 2, (pred[:, :2] + pred[:, 2:]) / 2
+            gap = np.linalg.norm(centre[:, None] - pred_centre[None], axis=2)
             near = np.clip(1.0 - gap / np.maximum(size[None, :], 1.0), 0.0, None)  # 1 at the centre, 0 a size away
             grow = (boxes[:, None, 3] - boxes[:, None, 1]) / np.maximum(pred[None, :, 3] - pred[None, :, 1], 1.0)
             score = np.where(iou >= self.match_iou, 1.0 + iou, np.where((grow > 0.6) & (grow < 1.7), near, 0.0))
@@ -237,12 +231,14 @@ class Signs(Stage):
         self.looks: Looks | None = None
 
     def find(self, image: np.ndarray, extra: np.ndarray | None = None, top: float | None = None,
-             known: Looks | None = None, extra_score: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, Looks]:
+             known: Looks | None = None, extra_score: np.ndarray | None = None
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, Looks]:
         """Sign boxes ``(N, 4)``, their class probabilities ``(N, K)``, the proposals
         ``(M, 4)`` they came from and this frame's looks, in one image (``extra``: the
-        detector's stop signs, ``extra_score`` its scores; ``top``: the lowest row a proposal's centre may have; ``known``: the
-        previous frame's looks, whose probabilities a proposal in nearly the same place
-        takes over instead of being classified again, for up to ``refresh`` frames)."""
+        detector's stop signs, ``extra_score`` its scores; ``top``: the lowest row a
+        proposal's centre may have; ``known``: the previous frame's looks, whose
+        probabilities a proposal in nearly the same place takes over instead of being
+        classified again, for up to ``refresh`` frames)."""
         c = self.config
         cand, family = propose(image, c.min_px, c.max_px, c.chroma, c.share,
                                None if top is None else top + c.max_px / 2, c.limit)

@@ -129,7 +129,7 @@ def run_gtsdb(data: Path, args: argparse.Namespace) -> dict:
         summary = Runner(source, Path(tmp) / "run", stages).run(progress=not args.quiet)
         frames = [json.loads(p.read_text()) for p in sorted((Path(tmp) / "run" / "frames").glob("*.json"))]
     per = {k: Counter() for k in KINDS}
-    called = right = on_sign = fp = 0
+    right = on_sign = fp = 0
     values = Counter()
     for i, frame in enumerate(frames):
         stem = Path(source.left[i]).stem
@@ -140,7 +140,6 @@ def run_gtsdb(data: Path, args: argparse.Namespace) -> dict:
             per[kind_of(cid)]["gt"] += 1
         for d, g in m["pairs"]:
             truth = kind_of(gt[g][1])
-            called += 1
             on_sign += 1
             if signs[d]["kind"] == truth:
                 right += 1
@@ -151,8 +150,8 @@ def run_gtsdb(data: Path, args: argparse.Namespace) -> dict:
         for d in m["unmatched"]:
             if signs[d]["kind"] == "other":
                 continue  # may be a sign of a class GTSDB does not label
-            called += 1
             fp += 1
+    called = on_sign + fp
     gt_all = sum(c["gt"] for c in per.values())
     found = sum(c["found"] for c in per.values())
     metrics: dict = {"layout": "gtsdb", "frames": len(frames), "gt": gt_all,
@@ -160,7 +159,8 @@ def run_gtsdb(data: Path, args: argparse.Namespace) -> dict:
                      "precision": round(right / called, 4) if called else None,
                      "precision_any": round(on_sign / called, 4) if called else None,
                      "fp_per_frame": round(fp / max(len(frames), 1), 4),
-                     "speed_limit_value_accuracy": round(values["right"] / values["found"], 4) if values["found"] else None}
+                     "speed_limit_value_accuracy": (round(values["right"] / values["found"], 4) if values["found"]
+                                                    else None)}
     for k in KINDS:
         metrics[f"{k}_gt"] = per[k]["gt"]
         metrics[f"{k}_recall"] = round(per[k]["found"] / per[k]["gt"], 4) if per[k]["gt"] else None
