@@ -7,15 +7,18 @@
   refinements of dense guesses (DIS on the stereo pair; in time the flow stage's flow when
   it ran, else DIS). PnP with RANSAC (then Levenberg-Marquardt on the inliers) gives the
   camera motion.
-- **flow** (monocular): road pixels of the previous and current frame (the flow stage's
-  dense flow when it ran, else Lucas-Kanade tracks of corners below the horizon) are
-  put on the ground plane with the calibrated camera height and pitch; a 2D rigid
-  transform between the two point sets (RANSAC, then least squares on the inliers) is
-  the ego's motion on the road.
+- **mono** (one camera): the road plane's homography between the frames, from corners of
+  the road region (object boxes left out) tracked by Lucas-Kanade into the previous frame
+  pre-warped by the last homography, RANSAC, decomposed with the camera height into
+  metres and the road's normal (the ``ground`` product). Where the road has too little
+  texture for corners (smooth asphalt a few metres a frame), **direct road alignment**
+  (:mod:`twin.stages.road_align`) takes over: the rotation from an essential matrix on the
+  whole static scene, the distance searched by correlating the road's pixels, within the
+  filtered speed's reach. A Kalman filter smooths both and coasts through misses.
 
 The camera motion becomes the ego's: ``speed`` is the signed distance travelled per
 second (forward positive), ``yaw_rate`` the turn about ego z per second (left positive).
-The stage writes the scene key ``ego`` (``source`` "stereo" or "flow") only when the
+The stage writes the scene key ``ego`` (``source`` "stereo" or "mono") only when the
 source gives none (set ``force`` to estimate it anyway); tracking runs after it
 (track uses ``ego``) so tracks are carried with this ego motion.
 
@@ -38,6 +41,8 @@ from twin.stage import Context, FrameInput, Stage, StageConfig, option
 
 from twin.flowfield import EgoMotion, grey, sample_flow
 from twin.products import GroundPlane
+
+from .road_align import RoadView, road_distance
 
 LK_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
 ROAD_LK_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 10, 0.03)  # pre-warped: small residual motion
@@ -63,7 +68,14 @@ class EgoConfig(StageConfig):
     ground_smoothing: float = option(0.2, gt=0, hi=1)  # weight of a frame's road normal in the smoothed one
     accel: float = option(6.0, gt=0)  # m/s²: how fast the speed may change (filter; hard braking is 8)
     yaw_accel: float = option(0.3, gt=0)  # rad/s²: how fast the yaw rate may change (filter)
-    max_sigma: float = option(1.0, gt=0)  # m/s: a speed less certain than this is not written
+    max_sigma: float = option(1.0, gt=0)  # m/s: a speed less certain than this is not written ...
+    lost_sigma: float = option(4.0, gt=0)  # m/s: ... and one less certain than this no longer bounds the next search
+    homography: bool = True  # mono: road features' homography first (off: direct alignment alone, to measure it)
+    direct: bool = True  # mono: where road features fail, align the road's pixels directly (stages.road_align)
+    direct_near: float = option(6.0, 0)  # m: nearer road left out of direct alignment (bonnet, dashboard reflections)
+    direct_score: float = option(0.2, -1, 1)  # the least correlation of a direct alignment ...
+    direct_contrast: float = option(0.0, 0, 2)  # ... and its least prominence over the search curve
+    max_speed: float = option(45.0, gt=0)  # m/s: the fastest drive searched without a filtered speed
 
 
 @dataclass
@@ -336,6 +348,35 @@ def _undistort(k, p: np.ndarray) -> np.ndarray:
     return cv2.undistortPoints(p.reshape(-1, 1, 2), k.K, np.asarray(k.dist), P=k.K).reshape(-1, 2)
 
 
+def relative_rotation(prev: np.ndarray, cur: np.ndarray, camera: Camera, boxes: np.ndarray, cfg: EgoConfig,
+                      scale: float = 0.5) -> tuple[np.ndarray, int] | None:
+    """The camera's rotation between two grey frames (``X_prev = R·X_cur + t``) and its
+    inlier count, from the whole static scene: an essential matrix (RANSAC) on Lucas-Kanade
+    tracks of corners outside the object ``boxes`` at ``scale``; the far field fixes it.
+    Tracks that stayed put are left out (the bonnet, reflections on the windscreen)."""
+    a_s, b_s = (cv2.resize(x, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA) for x in (cur, prev))
+    boxes = boxes * scale if len(boxes) else None
+    pts = grid_corners(a_s, feature_cell(2 * cfg.cell, a_s.shape[1]), cfg.quality, boxes)
+    if len(pts) < cfg.min_inliers:
+        return None
+    lk = dict(winSize=(21, 21), maxLevel=4, criteria=LK_CRITERIA)
+    p0 = pts.reshape(-1, 1, 2).astype(np.float32)
+    p1, st, _ = cv2.calcOpticalFlowPyrLK(a_s, b_s, p0, None, **lk)
+    back, st2, _ = cv2.calcOpticalFlowPyrLK(b_s, a_s, p1, None, **lk)  # forward-backward check
+    ok = (st.ravel() == 1) & (st2.ravel() == 1) & (np.linalg.norm((back - p0).reshape(-1, 2), axis=1) < 1.0)
+    a, b = pts[ok] / scale, p1.reshape(-1, 2)[ok].astype(np.float64) / scale
+    moved = np.linalg.norm(a - b, axis=1) > cfg.static_px
+    if moved.sum() < cfg.min_inliers:
+        return None
+    k = camera.intrinsics
+    au, bu = _undistort(k, a[moved]), _undistort(k, b[moved])
+    E, inl = cv2.findEssentialMat(au, bu, k.K, cv2.RANSAC, 0.999, 2.0 * cfg.ransac)
+    if E is None or inl is None or inl.sum() < cfg.min_inliers:
+        return None
+    n, R, _, inl = cv2.recoverPose(E[:3], au, bu, k.K, mask=inl.copy())
+    return (R, int(n)) if n >= cfg.min_inliers else None
+
+
 @dataclass
 class RoadMotion:
     """The road plane's motion between two frames.
@@ -456,6 +497,7 @@ class Ego(Stage):
             raise InputError(f"unknown ego method '{self.config.method}' (auto, stereo or mono)")
         self.guess = DenseGuess()
         self._masks: dict[tuple, np.ndarray] = {}  # road masks by camera: a cache, not state
+        self._views: dict[tuple, RoadView] = {}  # direct alignment's road views by camera: a cache
         self.load_state(None)
 
     def state_dict(self) -> dict:
@@ -481,6 +523,56 @@ class Ego(Stage):
         if outside is None:
             return road, reach
         return cv2.bitwise_and(road, outside), cv2.bitwise_and(reach, outside)
+
+    def direct(self, prev: np.ndarray, cur: np.ndarray, camera: Camera, boxes: np.ndarray,
+               dt: float) -> tuple[EgoEstimate, np.ndarray] | None:
+        """The mono measurement by direct road alignment (:mod:`twin.stages.road_align`):
+        the rotation from the static scene, the distance searched around the filtered speed
+        (from standstill to ``max_speed`` without one)."""
+        c = self.config
+        rot = relative_rotation(prev, cur, camera, boxes, c)
+        if rot is None:
+            return None
+        R, inliers = rot
+        Re = camera.R @ R @ camera.R.T
+        yaw_rate = math.atan2(Re[1, 0], Re[0, 0]) / dt
+
+        def move(d: float) -> np.ndarray:
+            return EgoMotion.from_ego(camera, dt, d / dt, yaw_rate).t
+
+        if self.filter is None:
+            lo, hi = 0.0, c.max_speed * dt
+        else:
+            half = max(4.0 * math.sqrt(self.filter.var[0] + (c.accel * dt) ** 2), 5.0) * dt
+            lo, hi = max(self.filter.x[0] * dt - half, 0.0), self.filter.x[0] * dt + half
+        view, keep = self._direct_view(camera, boxes)
+        normal = road_down(camera) if self.normal is None else self.normal
+        al = road_distance(view.undistort(prev), view.undistort(cur), view, keep, R, move, normal, camera.height,
+                           lo, hi)
+        if al is None or al.at_edge or al.score < c.direct_score or al.contrast <= c.direct_contrast:
+            return None
+        motion = EgoMotion(R, move(al.distance))
+        self.prior = plane_homography(camera.intrinsics.K, motion, normal, camera.height)
+        var = np.array([max(al.sigma / dt, 0.15) ** 2, 0.01 ** 2])  # yaw: essential-matrix rotation noise (KITTI)
+        return EgoEstimate(al.distance / dt, yaw_rate, motion, inliers, "mono"), var
+
+    def _direct_view(self, camera: Camera, boxes: np.ndarray) -> tuple[RoadView, np.ndarray]:
+        """The road view of direct alignment and its pixels to compare: the object boxes, with
+        the shadow below each (a third of its height), left out."""
+        c = self.config
+        key = ("direct", camera.intrinsics, camera.T_ego_cam.tobytes(), c.direct_near, c.road_range, c.road_width)
+        if key not in self._views:
+            self._views = {key: RoadView.of(camera, c.direct_near, c.road_range, c.road_width / 2)}
+        view = self._views[key]
+        if not len(boxes):
+            return view, view.mask
+        grown = np.array(boxes, np.float64)
+        grown[:, 3] += (grown[:, 3] - grown[:, 1]) / 3
+        h, w = view.mask.shape
+        out = box_mask((h, w), grown, view.scale)
+        if view.maps is not None:
+            out = cv2.remap(out, view.maps[0], view.maps[1], cv2.INTER_NEAREST, borderValue=255)
+        return view, view.mask & (out > 0)
 
     def method(self, frame: FrameInput) -> str:
         """The method for this frame: ``auto`` is stereo where the frame has a right image."""
@@ -508,11 +600,13 @@ class Ego(Stage):
             down = road_down(cam) if self.normal is None else self.normal
             motion = EgoMotion.from_ego(cam, dt, float(self.filter.x[0]), float(self.filter.x[1]))
             priors.append(plane_homography(cam.intrinsics.K, motion, down, cam.height))
-        rm = road_motion(grey(p.image), grey(f.image), cam, *self._road_masks(cam, boxes), priors, c,
-                         np.random.default_rng(f.index))
+        gp, gc = grey(p.image), grey(f.image)
+        rm = None
+        if c.homography:
+            rm = road_motion(gp, gc, cam, *self._road_masks(cam, boxes), priors, c, np.random.default_rng(f.index))
         if rm is None:
             self.prior = None
-            return None
+            return self.direct(gp, gc, cam, boxes, dt) if c.direct else None
         self.prior = rm.H
         if rm.normal is not None and np.linalg.norm(rm.motion.t) >= c.plane_travel:
             w = c.ground_smoothing
@@ -556,8 +650,9 @@ class Ego(Stage):
                 self.filter.update(z, var)
             source = est.source
         if self.filter.var[0] > c.max_sigma ** 2:
-            self.filter = None  # coasted too long: say nothing rather than guess
-            return out
+            if self.filter.var[0] > (c.lost_sigma) ** 2:
+                self.filter = None  # lost: the next measurement starts afresh
+            return out  # coasted too long to write: say nothing rather than guess (it still bounds the search)
         (speed, yaw_rate), sigma = self.filter.x, np.sqrt(self.filter.var)
         if -2 * sigma[0] < speed < 0:
             speed = 0.0  # a car does not roll back within the noise

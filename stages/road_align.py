@@ -1,0 +1,167 @@
+"""Direct road alignment: the distance driven between two frames from the road's pixels
+themselves, where the road has too little texture for feature tracks.
+
+Smooth, JPEG-compressed asphalt at a few metres a frame leaves Lucas-Kanade a handful of
+corners (the Tesla front camera at 5 fps keeps 10-30 of 300), but the road still carries
+shadows, tar seams, dash ends and worn paint. Here the camera's rotation comes from the
+whole static scene (an essential matrix on feature tracks outside the object boxes: the
+far field fixes it), the translation's direction from the ego's arc, and only its length
+``d`` is searched: for each ``d`` the previous frame's road is warped onto the current
+one by the plane's homography ``K (R + t(d)·nᵀ/h) K⁻¹`` and compared with normalised
+cross-correlation of high-passed images (lighting, vignetting and the lens's shading
+left out). The best ``d`` is refined on a finer grid; the left and right halves of the
+road, searched on their own, give the uncertainty.
+
+Convention: camera frame as OpenCV, motion ``X_prev = R·X_cur + t`` (m), images grey.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from twin.geometry import Camera
+
+
+@dataclass(frozen=True)
+class RoadView:
+    """The road region of a camera at ``scale``, in undistorted pixels.
+
+    ``maps`` undistort a ``scale``-sized image (``None`` for a lens without distortion);
+    ``K`` is the undistorted camera matrix at that scale; ``mask`` (bool) the pixels whose
+    rays meet the calibrated road between ``near`` and ``far`` m ahead, within ``half_width``
+    m either side, and come from inside the image; ``rows`` the rows that hold it."""
+
+    K: np.ndarray
+    maps: tuple[np.ndarray, np.ndarray] | None
+    mask: np.ndarray
+    rows: tuple[int, int]
+    scale: float
+
+    @classmethod
+    def of(cls, camera: Camera, near: float, far: float, half_width: float, scale: float = 0.5) -> "RoadView":
+        k = camera.intrinsics
+        w, h = round(k.width * scale), round(k.height * scale)
+        Kd = k.K.copy()
+        Kd[:2] *= scale
+        maps = None
+        if k.distorted:
+            maps = cv2.initUndistortRectifyMap(Kd, np.asarray(k.dist), None, Kd, (w, h), cv2.CV_32FC1)
+        uu, vv = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+        rays = np.column_stack(((uu.ravel() - Kd[0, 2]) / Kd[0, 0], (vv.ravel() - Kd[1, 2]) / Kd[1, 1], np.ones(uu.size)))
+        down = camera.R.T @ np.array([0.0, 0.0, -1.0])
+        dz = rays @ down
+        with np.errstate(divide="ignore", invalid="ignore"):
+            g = rays * (camera.height / dz)[:, None] @ camera.R.T + camera.t
+            mask = (dz > 0) & (g[:, 0] > near) & (g[:, 0] < far) & (np.abs(g[:, 1]) < half_width)
+        if maps is not None:  # undistorted pixels that come from inside the distorted image
+            mx, my = maps[0].ravel(), maps[1].ravel()
+            mask &= (mx >= 0) & (mx <= w - 1) & (my >= 0) & (my <= h - 1)
+        mask = mask.reshape(h, w)
+        rows = np.flatnonzero(mask.any(axis=1))
+        span = (int(rows[0]), int(rows[-1]) + 1) if len(rows) else (0, 0)
+        return cls(Kd, maps, mask, span, scale)
+
+    def undistort(self, grey: np.ndarray) -> np.ndarray:
+        """The image at this view's scale, undistorted, as float32."""
+        small = cv2.resize(grey, (self.mask.shape[1], self.mask.shape[0]), interpolation=cv2.INTER_AREA)
+        if self.maps is not None:
+            small = cv2.remap(small, self.maps[0], self.maps[1], cv2.INTER_LINEAR)
+        return small.astype(np.float32)
+
+
+def highpass(img: np.ndarray, sigma: float = 2.0) -> np.ndarray:
+    """The image less its blur: texture and edges, without lighting, vignetting or shading."""
+    return img - cv2.GaussianBlur(img, (0, 0), sigma)
+
+
+def road_distance(prev: np.ndarray, cur: np.ndarray, view: RoadView, keep: np.ndarray, R: np.ndarray,
+                  move: Callable[[float], np.ndarray], normal: np.ndarray, height: float, lo: float, hi: float,
+                  coarse: float = 0.1, fine: float = 0.02, baseline: float = 1.0) -> "Alignment | None":
+    """The distance driven between two frames by direct road alignment (see module).
+
+    ``prev``/``cur``: :meth:`RoadView.undistort` images; ``keep`` (bool, the view's shape):
+    road pixels to compare (object boxes left out); ``R`` the camera's rotation between the
+    frames; ``move(d)`` the camera translation ``t`` for a drive of ``d`` m; ``normal``
+    the road's unit normal in the camera frame (down) and ``height`` the camera's above it.
+    ``d`` is searched in ``[lo, hi]`` m, on a ``coarse`` grid, then a ``fine`` one around
+    the best. Returns ``None`` when the road has fewer than 500 pixels to compare."""
+    v0, v1 = view.rows
+    hc = highpass(cur)[v0:v1]
+    hp = highpass(prev)
+    # what did not change between the frames moves with the camera (the bonnet, dashboard
+    # reflections on the windscreen) and would pull the search to standstill: left out
+    texture = np.abs(hc)
+    mask = keep[v0:v1] & ~((texture > 2.0) & (np.abs(hc - hp[v0:v1]) < 0.25 * texture))
+    if np.count_nonzero(mask) < 500:
+        return None
+    K, Kinv = view.K, np.linalg.inv(view.K)
+    shift = np.array([[1.0, 0, 0], [0, 1.0, v0], [0, 0, 1.0]])  # crop pixels -> view pixels
+    w = hc.shape[1]
+    left = np.zeros(mask.shape, bool)
+    left[:, : int(round(K[0, 2]))] = True  # the road left of the camera's column
+
+    def scores(ds: np.ndarray, halves: bool) -> np.ndarray:
+        """NCC per distance of the whole road and, with ``halves``, of its left and right
+        halves on their own: ``(len(ds), 3)`` (-1 where a part has too few pixels)."""
+        out = np.full((len(ds), 3), -1.0)
+        for i, d in enumerate(ds):
+            H = K @ (R + np.outer(move(float(d)), normal) / height) @ Kinv
+            warped = cv2.warpPerspective(hp, H @ shift, (w, v1 - v0), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                         borderMode=cv2.BORDER_CONSTANT, borderValue=float("nan"))
+            m = mask & np.isfinite(warped)
+            for j, part in enumerate((m, m & left, m & ~left) if halves else (m,)):
+                a, b = warped[part], hc[part]
+                if len(a) < 200:
+                    continue
+                a, b = a - a.mean(), b - b.mean()
+                out[i, j] = float(a @ b) / math.sqrt(max(float(a @ a) * float(b @ b), 1e-18))
+        return out
+
+    grid = np.arange(lo, hi + coarse / 2, coarse)
+    first = scores(grid, False)
+    # the true drive aligns the road's fine texture: a narrow peak; low-frequency content
+    # (shading, what moves with the camera) lifts the curve broadly. Rank by prominence
+    # over the curve's running median (``baseline`` m wide).
+    n = max(int(round(baseline / coarse)) | 1, 3)
+    padded = np.pad(first[:, 0], n // 2, mode="edge")
+    prominence = first[:, 0] - np.median(np.lib.stride_tricks.sliding_window_view(padded, n), axis=1)
+    k = int(prominence.argmax())
+    near = np.arange(grid[k] - coarse, grid[k] + coarse + fine / 2, fine)
+    second = scores(near, True)
+    picks = [_peak(near, second[:, j]) for j in range(3)]
+    d = picks[0]
+    spread = abs(picks[1] - picks[2]) / 2 if second[:, 1].max() > 0 and second[:, 2].max() > 0 else coarse
+    contrast = float(prominence[k])
+    at_edge = k == 0 and lo > 0 or k == len(grid) - 1
+    return Alignment(d, spread, float(second[:, 0].max()), contrast, at_edge)
+
+
+def _peak(xs: np.ndarray, ys: np.ndarray) -> float:
+    """Where ``ys`` peaks over ``xs`` (a regular grid): the parabola through the best sample
+    and its neighbours."""
+    k = int(ys.argmax())
+    if 0 < k < len(xs) - 1:
+        a, b, c = ys[k - 1], ys[k], ys[k + 1]
+        den = a - 2 * b + c
+        if den < 0:
+            return float(xs[k] + 0.5 * (a - c) / den * (xs[1] - xs[0]))
+    return float(xs[k])
+
+
+@dataclass
+class Alignment:
+    """A direct road alignment: ``distance`` driven (m), its uncertainty ``sigma`` (m, half
+    the left and right halves' disagreement), the best ``score`` (NCC), its ``contrast``
+    over the median score of the search (a flat curve says nothing) and whether the best
+    lay at the search's far end (``at_edge``: the drive may be longer)."""
+
+    distance: float
+    sigma: float
+    score: float
+    contrast: float
+    at_edge: bool
