@@ -19,7 +19,7 @@ import numpy as np
 from twin.lifting import height_sigmas, lift_ground, lift_mounted, size_priors
 from twin.objects import rows
 from twin.stage import Context, Stage, StageConfig, option
-from twin.vocab import MOUNTING, sign_height
+from twin.vocab import MOUNTING, VEHICLES, sign_height
 
 from .draw import bev_view, draw_boxes
 
@@ -28,6 +28,14 @@ from .draw import bev_view, draw_boxes
 class LiftConfig(StageConfig):
     horizon_margin: float = option(4.0, 0)  # px below the horizon where ground projection starts to count
     pitch_sigma: float = option(0.015, 0)  # rad, road pitch relative to the calibrated plane (1-sigma)
+    # vehicles share the frame's road pitch that their bottom edges and heights agree on (on
+    # unrelated stills the calibrated plane is off by the body's pitch and the slope ahead);
+    # people are left out: they stand on kerbs and pavements off the road's plane, and the
+    # detector's person boxes disagree with their height prior (KITTI object: given the
+    # vehicles' pitch, labelled people's range error grew 0.050 -> 0.055; pooled among
+    # themselves, detected people's 0.107 -> 0.112)
+    frame_pitch: bool = True
+    pitch_spread: float = option(0.005, 0)  # rad, pitch scatter from one object's ground to the next's
     refine_size: bool = True  # scale the class prior's height/width from the box at its range
     light_height: float = option(MOUNTING["traffic_light"][0], gt=0)  # m above the road
     sign_height: float = option(MOUNTING["sign"][0], gt=0)
@@ -58,7 +66,9 @@ class Lift(Stage):
         objs = ctx.objects
         objs = objs[objs.has("box")]
         res = lift_ground(cam, objs.xyxy, size_priors(objs.cls), objs.flag("truncated"), c.horizon_margin,
-                          c.refine_size, c.pitch_sigma, height_sigmas(objs.cls))
+                          c.refine_size, c.pitch_sigma, height_sigmas(objs.cls),
+                          on_road=np.isin(objs.cls, list(VEHICLES)) if c.frame_pitch else None,
+                          pitch_spread=c.pitch_spread)
         centre, size = [_vec(x) for x in res["center"]], [_vec(x) for x in res["size"]]
         conf = [round(float(x), 3) for x in res["confidence"]]
         ctx.provide("lifted", replace(objs, fields=objs.fields | dict(

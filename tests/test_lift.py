@@ -117,3 +117,23 @@ def test_the_lift_stage_puts_objects_on_the_measured_road_plane():
 
     on_plane, calibrated_only = abs(lifted_x({"ground": plane}) - 15.0), abs(lifted_x({}) - 15.0)
     assert on_plane < 0.3 and calibrated_only > 3 * on_plane
+
+
+def test_vehicles_share_the_road_pitch_of_the_frame():
+    """The road tilts 1 deg against the calibration: alone, a car's bottom edge puts it
+    too near; three other cars whose heights disagree with their bottom edges by the same
+    pitch move it back, and a person (not on the road's plane) keeps the calibrated plane."""
+    truth = Camera.mounted(K, 1.65, pitch=0.0175)
+    cam = Camera.mounted(K, 1.65)
+    size = SIZE_PRIORS["car"]
+    xys = [(12.0, 0.5), (18.0, -3.5), (25.0, 3.0), (32.0, -1.0)]
+    boxes = np.array([box_of(truth, xy, size) for xy in xys])
+    sizes = np.tile(size, (4, 1))
+    flat = lift_ground(cam, boxes, sizes, np.zeros(4, bool))
+    shared = lift_ground(cam, boxes, sizes, np.zeros(4, bool), on_road=np.ones(4, bool))
+    alone = lift_ground(cam, boxes[:1], sizes[:1], np.zeros(1, bool), on_road=np.ones(1, bool))
+    err = lambda res: abs(res["center"][0][0] - xys[0][0]) / xys[0][0]  # noqa: E731
+    assert err(shared) < 0.5 * err(flat)
+    assert alone["center"][0] == pytest.approx(flat["center"][0])  # no other object: the calibrated plane
+    person = lift_ground(cam, boxes, sizes, np.zeros(4, bool), on_road=np.array([False, True, True, True]))
+    assert person["center"][0] == pytest.approx(flat["center"][0])

@@ -62,10 +62,70 @@ def ground_heights(camera: Camera, boxes: np.ndarray, horizon_margin: float = 4.
     return np.where(told, (y2 - y1) * z / k.fy, np.nan), told
 
 
+def occluded_bottom(boxes: np.ndarray, margin: float = 2.0) -> np.ndarray:
+    """Per box: its bottom-edge midpoint lies inside another box whose bottom is lower
+    by more than ``margin`` px (a nearer object hides where it meets the road)."""
+    b = np.asarray(boxes, np.float64).reshape(-1, 4)
+    u, v = (b[:, 0] + b[:, 2]) / 2, b[:, 3]
+    inside = (b[None, :, 0] <= u[:, None]) & (u[:, None] <= b[None, :, 2]) & \
+             (b[None, :, 1] <= v[:, None]) & (v[:, None] <= b[None, :, 3]) & (b[None, :, 3] > v[:, None] + margin)
+    np.fill_diagonal(inside, False)
+    return inside.any(axis=1)
+
+
+def ground_depth(camera: Camera, uv: np.ndarray, pitch: np.ndarray) -> np.ndarray:
+    """Camera depth where each pixel's ray meets the road plane of a camera pitched down
+    by ``pitch`` (rad, one per pixel) more than calibrated; NaN at or above the horizon."""
+    rays = camera.pixel_to_ray(uv)
+    ego = rays @ camera.R.T
+    down = -np.sin(pitch) * ego[:, 0] + np.cos(pitch) * ego[:, 2]  # vertical part, turned about ego y
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = -camera.t[2] / down
+    return np.where(np.isfinite(t) & (t > 0), t * rays[:, 2], np.nan)
+
+
+def road_pitch(camera: Camera, boxes: np.ndarray, z_h: np.ndarray, height_sigma: float | np.ndarray,
+               told: np.ndarray, prior_sigma: float, spread: float, box_sigma: float = 1.5,
+               huber: float = 2.0, step: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
+    """Pitch of the road under each object against the calibrated plane (rad, > 0: the
+    camera looks more steeply down at it), from *the other* objects of the frame, and its
+    error (rad), both ``(N,)``.
+
+    An object whose bottom edge and height can both be ``told`` says which pitch makes its
+    bottom-edge depth meet its height depth: in inverse depth the ground cue is linear in
+    the pitch, so that pitch is the gap over the slope; its error is the height cue's
+    (class ``height_sigma``), the bottom edge's (``box_sigma`` px) and ``spread``, the
+    road's own scatter from one object to the next (no road is a plane; ground under each).
+    The prior ``N(0, prior_sigma²)`` splits into that scatter and a part the frame shares
+    (the body's pitch, a slope ahead); the shared part is pooled by inverse variance with
+    Huber weights (an object ``huber`` sigmas off counts less: a van taken for a car, an
+    occluded bottom edge) and each object is left out of its own pool, so that its height
+    cue is not counted twice. Alone, an object keeps the calibrated plane and ``prior_sigma``."""
+    n = len(boxes)
+    uv = np.column_stack(((boxes[:, 0] + boxes[:, 2]) / 2, boxes[:, 3]))
+    u0 = 1.0 / ground_depth(camera, uv, np.zeros(n))
+    slope = (1.0 / ground_depth(camera, uv, np.full(n, step)) - u0) / step
+    ok = told & np.isfinite(u0) & np.isfinite(slope) & (slope > 0)
+    u0, slope = np.where(ok, u0, 0.0), np.where(ok, slope, 1.0)
+    u_h = 1.0 / z_h
+    theta = np.where(ok, (u_h - u0) / slope, 0.0)
+    var = ((height_sigma * u_h) ** 2 + (0.02 * u0) ** 2) / slope**2 + (box_sigma / camera.intrinsics.fy) ** 2 + spread**2
+    info = np.where(ok, 1.0 / var, 0.0)
+    prior_info = 1.0 / max(prior_sigma**2 - spread**2, 1e-12)
+    w = np.ones(n)
+    for _ in range(5):  # iteratively reweighted about the pooled estimate
+        a, b = prior_info + np.sum(w * info), np.sum(w * info * theta)
+        r = np.abs(theta - b / a) * np.sqrt(info)
+        w = np.where(r > huber, huber / np.maximum(r, 1e-12), 1.0)
+    a_out = a - w * info
+    return (b - w * info * theta) / a_out, np.sqrt(1.0 / a_out + spread**2)
+
+
 def lift_ground(camera: Camera, boxes: np.ndarray, sizes: np.ndarray, truncated: np.ndarray,
                 horizon_margin: float = 4.0, refine_size: bool = True, pitch_sigma: float = 0.015,
                 height_sigma: float | np.ndarray = 0.08, border: float = 2.0, extra_z: np.ndarray | None = None,
-                extra_sigma: np.ndarray | None = None) -> dict[str, np.ndarray]:
+                extra_sigma: np.ndarray | None = None, on_road: np.ndarray | None = None,
+                pitch_spread: float = 0.005) -> dict[str, np.ndarray]:
     """3D centres ``(N, 3)``, sizes ``(N, 3)``, confidences ``(N,)``, the camera depth
     of the near face ``near_depth (N,)`` of road objects and its expected error
     ``near_sigma (N,)`` (m).
@@ -76,7 +136,9 @@ def lift_ground(camera: Camera, boxes: np.ndarray, sizes: np.ndarray, truncated:
     height against the class height (relative error ``height_sigma``). A box cut by the
     image bottom or sitting at the horizon has no ground cue; one cut at the top no height
     cue. ``extra_z`` / ``extra_sigma`` add a measured near-face depth (e.g. stereo; NaN
-    where missing) to the fusion. The lateral position comes from the box's left and right edges, which are the
+    where missing) to the fusion. Objects ``on_road`` (a mask: vehicles; None: none) share
+    the road's pitch of the frame (:func:`road_pitch`, ``pitch_spread`` its scatter between
+    objects): their ground cue uses the pitch the others' cues agree on. The lateral position comes from the box's left and right edges, which are the
     box's outermost corners (near or far, depending on the side), using only edges not cut
     by the image border. The centre is then half a length beyond the near face.
     """
@@ -99,6 +161,14 @@ def lift_ground(camera: Camera, boxes: np.ndarray, sizes: np.ndarray, truncated:
     box_h = y2 - y1
     z_h = near_depth_from_height(box_h, sizes, k.fy, hc)
     z_g = camera.ego_to_cam(np.where(use_ground[:, None], ground, 0.0))[:, 2]
+    if on_road is not None and on_road.any():
+        road = np.asarray(on_road, bool).reshape(-1)
+        told = road & use_ground & use_height & ~occluded_bottom(boxes)  # a hidden bottom is no ground contact
+        pitch, sigma = road_pitch(camera, boxes, z_h, height_sigma, told, pitch_sigma, pitch_spread)
+        pitch, pitch_sigma = np.where(road, pitch, 0.0), np.where(road, sigma, pitch_sigma)
+        z_p = ground_depth(camera, np.column_stack((mid, y2)), pitch)
+        use_ground &= np.isfinite(z_p)  # a bottom edge at the horizon the pitch moved
+        z_g = np.where(use_ground, z_p, z_g)
     var_g = (z_g**2 * pitch_sigma / hc) ** 2 + (0.02 * z_g) ** 2
     var_h = (height_sigma * z_h) ** 2
     w_g = np.where(use_ground, 1.0 / np.maximum(var_g, 1e-9), 0.0)

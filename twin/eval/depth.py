@@ -47,7 +47,7 @@ from typing import Callable
 import numpy as np
 
 from ..errors import InputError
-from ..vocab import ROAD_CLASSES
+from ..vocab import ROAD_CLASSES, VEHICLES
 from .layouts import detect_layout
 
 HELP = ("object depth per box: robust stereo box depth (KITTI 2015) or monocular ground-plane "
@@ -217,17 +217,6 @@ def box_truth(truth: np.ndarray, box, min_pixels: int) -> tuple[float, float]:
     return float(q2), float((q3 - q1) / q2)
 
 
-def occluded_bottom(boxes: np.ndarray, margin: float = 2.0) -> np.ndarray:
-    """Per box: its bottom-edge midpoint lies inside another box whose bottom is lower
-    by more than ``margin`` px (a nearer object hides where it meets the road)."""
-    b = np.asarray(boxes, np.float64).reshape(-1, 4)
-    u, v = (b[:, 0] + b[:, 2]) / 2, b[:, 3]
-    inside = (b[None, :, 0] <= u[:, None]) & (u[:, None] <= b[None, :, 2]) & \
-             (b[None, :, 1] <= v[:, None]) & (v[:, None] <= b[None, :, 3]) & (b[None, :, 3] > v[:, None] + margin)
-    np.fill_diagonal(inside, False)
-    return inside.any(axis=1)
-
-
 # -- metrics -------------------------------------------------------------------------------
 
 def rel_errors(est: np.ndarray, truth: np.ndarray) -> np.ndarray:
@@ -325,7 +314,7 @@ def evaluate_kitti2015(root: Path, args: argparse.Namespace, boxes_for: BoxSourc
 
 def evaluate_kitti_raw(root: Path, args: argparse.Namespace, boxes_for: BoxSource, used: list) -> dict:
     from twin.calib import load as load_calib
-    from twin.lifting import height_sigmas, lift_ground, size_priors
+    from twin.lifting import height_sigmas, lift_ground, occluded_bottom, size_priors
 
     proj, cal_file = velodyne_projection(root.parent)
     images = sorted((root / "image_02" / "data").glob("*.png"))
@@ -357,8 +346,9 @@ def evaluate_kitti_raw(root: Path, args: argparse.Namespace, boxes_for: BoxSourc
         arr = np.array([b.box for b in bxs])
         # the lifting stage's near-face depth: ground plane and class height, fused
         plane = planes.get(img_path.stem)
-        lifted = lift_ground(plane.camera if plane else camera, arr, size_priors([b.cls for b in bxs]),
-                             arr[:, 3] >= h - 2, height_sigma=height_sigmas([b.cls for b in bxs]))
+        cls = [b.cls for b in bxs]
+        lifted = lift_ground(plane.camera if plane else camera, arr, size_priors(cls), arr[:, 3] >= h - 2,
+                             height_sigma=height_sigmas(cls), on_road=np.isin(cls, list(VEHICLES)))
         z = lifted["near_depth"]
         ok = np.isfinite(z) & (z > 0)
         occ = occluded_bottom(arr)
