@@ -551,6 +551,8 @@ class Ego(Stage):
                            lo, hi)
         if al is None or al.at_edge or al.score < c.direct_score or al.contrast <= c.direct_contrast:
             return None
+        if al.sigma / dt > c.lost_sigma:
+            return None  # the road's halves disagree: it gave no single answer
         motion = EgoMotion(R, move(al.distance))
         self.prior = plane_homography(camera.intrinsics.K, motion, normal, camera.height)
         var = np.array([max(al.sigma / dt, 0.15) ** 2, 0.01 ** 2])  # yaw: essential-matrix rotation noise (KITTI)

@@ -105,40 +105,45 @@ def road_distance(prev: np.ndarray, cur: np.ndarray, view: RoadView, keep: np.nd
     left = np.zeros(mask.shape, bool)
     left[:, : int(round(K[0, 2]))] = True  # the road left of the camera's column
 
-    def scores(ds: np.ndarray, halves: bool) -> np.ndarray:
-        """NCC per distance of the whole road and, with ``halves``, of its left and right
-        halves on their own: ``(len(ds), 3)`` (-1 where a part has too few pixels)."""
+    def scores(ds: np.ndarray) -> np.ndarray:
+        """NCC per distance of the whole road, its left and its right half: ``(len(ds), 3)``
+        (-1 where a part has too few pixels). The halves' sums make the whole's."""
         out = np.full((len(ds), 3), -1.0)
         for i, d in enumerate(ds):
             H = K @ (R + np.outer(move(float(d)), normal) / height) @ Kinv
             warped = cv2.warpPerspective(hp, H @ shift, (w, v1 - v0), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                          borderMode=cv2.BORDER_CONSTANT, borderValue=float("nan"))
             m = mask & np.isfinite(warped)
-            for j, part in enumerate((m, m & left, m & ~left) if halves else (m,)):
+            sums = []
+            for part in (m & left, m & ~left):
                 a, b = warped[part], hc[part]
-                if len(a) < 200:
-                    continue
-                a, b = a - a.mean(), b - b.mean()
-                out[i, j] = float(a @ b) / math.sqrt(max(float(a @ a) * float(b @ b), 1e-18))
+                sums.append((len(a), float(a.sum()), float(b.sum()), float(a @ b), float(a @ a), float(b @ b)))
+            sums.insert(0, tuple(x + y for x, y in zip(*sums)))
+            for j, (n, sa, sb, sab, saa, sbb) in enumerate(sums):
+                if n >= 200:
+                    out[i, j] = (sab - sa * sb / n) / math.sqrt(max((saa - sa * sa / n) * (sbb - sb * sb / n), 1e-18))
         return out
 
     grid = np.arange(lo, hi + coarse / 2, coarse)
-    first = scores(grid, False)
+    first = scores(grid)
     # the true drive aligns the road's fine texture: a narrow peak; low-frequency content
-    # (shading, what moves with the camera) lifts the curve broadly. Rank by prominence
-    # over the curve's running median (``baseline`` m wide).
+    # (shading, a solid line along the road, what moves with the camera) lifts the curve
+    # broadly. Rank by prominence over the curve's running median (``baseline`` m wide).
     n = max(int(round(baseline / coarse)) | 1, 3)
-    padded = np.pad(first[:, 0], n // 2, mode="edge")
-    prominence = first[:, 0] - np.median(np.lib.stride_tricks.sliding_window_view(padded, n), axis=1)
-    k = int(prominence.argmax())
+    padded = np.pad(first, ((n // 2, n // 2), (0, 0)), mode="edge")
+    prominence = first - np.median(np.lib.stride_tricks.sliding_window_view(padded, n, axis=0), axis=2)
+    best = prominence.argmax(axis=0)
+    k = int(best[0])
     near = np.arange(grid[k] - coarse, grid[k] + coarse + fine / 2, fine)
-    second = scores(near, True)
-    picks = [_peak(near, second[:, j]) for j in range(3)]
-    d = picks[0]
-    spread = abs(picks[1] - picks[2]) / 2 if second[:, 1].max() > 0 and second[:, 2].max() > 0 else coarse
-    contrast = float(prominence[k])
+    second = scores(near)
+    d = _peak(near, second[:, 0])
+    # each half searched on its own over the whole range: where they disagree, the road
+    # gave no single answer (one side holds only a solid line, a dash matched a gap)
+    halves = [_peak(grid, np.where(np.abs(np.arange(len(grid)) - best[j]) <= 1, first[:, j], -2.0))
+              for j in (1, 2)]
+    spread = abs(halves[0] - halves[1]) / 2 if min(first[:, 1].max(), first[:, 2].max()) > -1 else hi - lo
     at_edge = k == 0 and lo > 0 or k == len(grid) - 1
-    return Alignment(d, spread, float(second[:, 0].max()), contrast, at_edge)
+    return Alignment(d, max(spread, fine), float(second[:, 0].max()), float(prominence[k, 0]), at_edge)
 
 
 def _peak(xs: np.ndarray, ys: np.ndarray) -> float:

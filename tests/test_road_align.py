@@ -95,3 +95,22 @@ def test_road_view_undistorts_onto_the_road(camera: Camera) -> None:
     near_row = (camera.project_ego(np.array([[6.0, 0.0, 0.0]]))[0][0, 1]) * view.scale
     assert rows[0] > horizon and rows[-1] <= math.ceil(near_row) + 1
     assert highpass(np.full((10, 10), 50, np.float32)).max() == pytest.approx(0.0, abs=1e-4)
+
+
+def test_halves_that_disagree_make_the_alignment_uncertain(camera: Camera) -> None:
+    """Each half of the road is searched on its own: where the left half moved 0.5 m and the
+    right half 2.0 m (something sliding along beside the road, a dash matched to a gap),
+    the uncertainty says so instead of trusting the combined peak."""
+    tex = _texture(7)
+    prev = _render(tex, camera, 0.0)
+    cur = _render(tex, camera, 2.0)
+    cur[:, :320] = _render(tex, camera, 0.5)[:, :320]
+    view = RoadView.of(camera, 6.0, 30.0, 4.0)
+
+    def move(d: float) -> np.ndarray:
+        return EgoMotion.from_ego(camera, DT, d / DT, 0.0).t
+
+    al = road_distance(view.undistort(prev), view.undistort(cur), view, view.mask, np.eye(3), move,
+                       road_down(camera), camera.height, 0.0, 4.0)
+    assert al is not None
+    assert al.sigma == pytest.approx(0.75, abs=0.1)
