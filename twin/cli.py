@@ -191,6 +191,13 @@ def cmd_view(args: argparse.Namespace) -> int:
                 frames_dir=args.frames_dir, image_format=args.image_format)
 
 
+def cmd_export(args: argparse.Namespace) -> int:
+    from .export import export
+
+    print(export(args.run_dir, args.format, args.out, progress=not args.quiet))
+    return 0
+
+
 def cmd_schema(args: argparse.Namespace) -> int:
     from .schema import schema_text
 
@@ -287,6 +294,23 @@ def parser() -> argparse.ArgumentParser:
                         "or none (default: %(default)s)")
     w.add_argument("--play", action="store_true", help="Viser: start playing at once")
     w.set_defaults(func=cmd_view)
+
+    from .export import help_lines
+
+    x = sub.add_parser("export", help="write a run's scene as CSV, KITTI tracking results, OpenLABEL or MCAP",
+                       formatter_class=fmt,
+                       description="Write a run folder's scene (frames/*.json) in another tool's format, to one file.",
+                       epilog="formats:\n" + help_lines() + "\n\nexamples:\n"
+                              "  twin export RUN --format csv --out RUN.csv              a table for Blender, pandas\n"
+                              "  twin export RUN --format kitti --out results/0000.txt   KITTI's tracking devkit\n"
+                              "  twin export RUN --format openlabel --out RUN.json       ASAM OpenLABEL 1.0\n"
+                              "  twin export RUN --format mcap --out RUN.mcap            Foxglove, Lichtblick "
+                              "(pip install \"twin[export]\")")
+    x.add_argument("run_dir", help="run folder written by 'twin run' or 'twin demo' (or a 'twin synth' folder)")
+    x.add_argument("--format", required=True, metavar="FORMAT", help="csv, kitti, openlabel or mcap (see below)")
+    x.add_argument("--out", required=True, metavar="FILE", help="file to write (replaced whole once the export is done)")
+    x.add_argument("--quiet", action="store_true", help="no progress bar")
+    x.set_defaults(func=cmd_export)
 
     sc = sub.add_parser("schema", help="print the scene JSON Schema")
     sc.set_defaults(func=cmd_schema)
