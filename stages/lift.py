@@ -63,7 +63,8 @@ class Lift(Stage):
         conf = [round(float(x), 3) for x in res["confidence"]]
         ctx.provide("lifted", replace(objs, fields=objs.fields | dict(
             center=centre, size=size, confidence=conf, near_depth=list(res["near_depth"]),
-            near_sigma=list(res["near_sigma"]))))
+            near_sigma=list(res["near_sigma"]), ground_depth=list(res["ground_depth"]),
+            ground_sigma=list(res["ground_sigma"]))))
         out = {"objects": rows(objs.key, center=centre, size=size, confidence=conf)}
         for key, mount in (("traffic_lights", c.light_height), ("signs", c.sign_height)):
             items = ctx.table(key)

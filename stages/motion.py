@@ -43,14 +43,17 @@ traffic), one that never moved **parked**; people and bikes at rest are always
 (tiny image motion) is moving, and a parked car passing by (large image motion) is
 parked. What lifting from size priors cannot tell apart is an object at rest from one
 moving slowly along the ego's direction: with the ego at 10 m/s, a car ahead setting off
-or first seen at under about 5 m/s, or a pedestrian walking along at 1.3 m/s, reads as
-at rest.
+or first seen at under about 5 m/s, reads as at rest, and so does a pedestrian walking
+along at 1.3 m/s whose height is a few per cent under the prior (lifted too far, so
+slower); one of the prior's height turns moving after about two seconds (synthetic).
 
 **Stereo measures that scale error** where the stereo stage ran: per track, the log ratio
 of the lifted to the stereo depth of its box (the nearest surface's middle, from boxes no
 nearer object's box overlaps), over ``scale_window``, gives a posterior of ``ε`` with the
 class prior (:func:`scale_estimate`). The fit's velocity is corrected by ``ε̂·v_cam`` and
-the scale term shrinks to the posterior's. Positions and flow depths both stay lifted
+the scale term shrinks to the posterior's. **Without stereo, the ground cue** (the box's
+bottom edge on the road, which errs with the road's pitch and not with the size prior)
+is that measurement instead, with lifting's own error of the cue (weak at range). Positions and flow depths both stay lifted
 (stereo-fused ranges err differently, with range, and would look like motion). People and
 bikes are fitted over ``slow_window`` (two strides: a gait sways the box, and so the
 lifted range, about once a second).
@@ -108,6 +111,8 @@ class MotionConfig(StageConfig):
     scale_window: float = option(2.0, gt=0)  # s of lifted-over-stereo depth ratios in a track's scale estimate
     scale_correlation: float = option(0.6, 0, 1)  # lag-1 correlation of those ratios' errors (measured 0.4-0.6 on synthetic)
     stereo_scale_floor: float = option(0.03, 0)  # relative error of a stereo box depth no window averages (which surface)
+    ground_scale: bool = True  # without stereo, measure each track's range scale against lifting's ground cue alone
+    ground_scale_floor: float = option(0.02, 0)  # relative error of the ground cue no window averages (camera height)
     max_gap: float = option(1.0, 0)  # s: history older than this when a track reappears is dropped
     ego_hold: float = option(0.3, 0)  # s: frames without ego motion this soon after the last keep its motion
     prior_dof: float = option(4.0, gt=0)  # weight (degrees of freedom) of the nominal noise against the fit's residuals
@@ -120,7 +125,7 @@ class TrackMotion:
     cls: str
     positions: list = field(default_factory=list)  # (t, xy (2,), cov (2, 2)) in the world frame
     flows: list = field(default_factory=list)  # (t, v (2,), cov (2, 2)) world velocities from flow
-    scales: list = field(default_factory=list)  # (t, ln(lifted / stereo depth), variance)
+    scales: list = field(default_factory=list)  # (t, ln(lifted / stereo or ground-cue depth), variance, floor)
     state: str | None = None  # None (undecided), "moving", "rest"
     was_moving: bool = False
     last_seen: float = 0.0
@@ -360,9 +365,14 @@ class MotionClassifier:
 
     # -- per frame ----------------------------------------------------------------------
     def scale_sigma(self, cls: str) -> float:
-        """Relative range scale error of lifting for a class: ``scale_sigma`` (cars,
-        people, bikes), more for classes whose real heights spread more around their prior
-        (:data:`twin.vocab.HEIGHT_SIGMA`: trucks run from pickups to box trucks)."""
+        """Relative range scale error of lifting for a class: ``scale_sigma`` for cars,
+        people and bikes (what it was measured on: 5.5 % per car track, 6 % per
+        pedestrian), more for the other classes whose real heights spread more around their
+        prior than cars' (:data:`twin.vocab.HEIGHT_SIGMA`: trucks run from pickups to box
+        trucks). People's height prior is wider than cars' too, but scaling theirs by it
+        (7.5 %) hid a pedestrian walking along with the ego, as if at rest."""
+        if cls == "car" or cls in SLOW_ROAD_USERS:
+            return self.cfg.scale_sigma
         h = float(height_sigmas([cls])[0])
         return self.cfg.scale_sigma * max(h / HEIGHT_SIGMA["car"], 1.0)
 
@@ -372,10 +382,11 @@ class MotionClassifier:
 
     def update(self, track_id: int, cls: str, t: float, xy: np.ndarray | None, cov: np.ndarray | None,
                flow_v: tuple[np.ndarray, np.ndarray] | None = None, direction: float | None = None,
-               scale: tuple[float, float] | None = None) -> TrackMotion:
+               scale: tuple[float, float, float] | None = None) -> TrackMotion:
         """Add one frame's evidence for a track (``xy``/``cov``: raw ego-frame ground
         position, None to add none; ``flow_v``: world velocity and covariance in ego axes;
-        ``scale``: ``ln(lifted / stereo depth)`` and its variance) and run the test."""
+        ``scale``: ``ln(lifted / stereo or ground-cue depth)``, its variance and the floor
+        of its error that no window averages) and run the test."""
         c = self.cfg
         tm = self.tracks.get(track_id)
         if tm is None:
@@ -397,7 +408,7 @@ class MotionClassifier:
         tm.scales = [r for r in tm.scales if r[0] > t - c.scale_window + 1e-6]
         # the range scale error: measured against stereo where it can be, else the prior's
         sigma = self.scale_sigma(cls)
-        est = scale_estimate(tm.scales, sigma, c.scale_correlation, c.stereo_scale_floor,
+        est = scale_estimate(tm.scales, sigma, c.scale_correlation, max((r[3] for r in tm.scales), default=0.0),
                              (-c.scale_near, c.scale_far) if cls == "car" else None)
         bias, sigma = est if est is not None else (0.0, sigma)
         systematic = scale_cov(self.velocity, sigma)
@@ -505,7 +516,10 @@ class Motion(Stage):
             corner_tracks = box_tracks(fr.grey, fr.prev_grey, boxes, fr.flow, fr.scale)
         stereo = ctx.product("disparity")
         stereo_ran = stereo is not None
-        scales = self.stereo_scales(ctx, stereo, tracked, raw) if c.use_stereo and stereo_ran else {}
+        if c.use_stereo and stereo_ran:
+            scales = self.stereo_scales(ctx, stereo, tracked, raw)
+        else:
+            scales = self.ground_scales(tracked, raw) if c.ground_scale else {}
         for i, o in enumerate(tracked):
             tid = o["track_id"]
             r = raw.get(o["key"], o)
@@ -545,31 +559,44 @@ class Motion(Stage):
         return {"objects": rows([o["key"] for o in tracked], motion=[o["motion"] for o in tracked],
                                 yaw=[o["yaw"] for o in tracked])}
 
+    def ground_scales(self, tracked: list[dict], raw: dict) -> dict[int, tuple[float, float, float]]:
+        """Per index into ``tracked``: ``ln(lifted / ground-cue depth)`` of its near face,
+        the variance of that log ratio and its floor, where no stereo ran. The ground cue
+        (the box's bottom edge on the road) errs with the road's pitch, apart from the
+        class size prior, so over a track it measures the prior's misfit as stereo does,
+        with lifting's own error model of the cue. Left out as for stereo: boxes cut by
+        the border, and boxes overlapped by a nearer object's box (their bottom edge may be
+        hidden)."""
+        out = {}
+        for i in unoccluded(tracked):
+            r = raw.get(tracked[i]["key"], tracked[i])
+            zn, zg, sg = (r.get(k) for k in ("near_depth", "ground_depth", "ground_sigma"))
+            if zn is None or zg is None or sg is None or not (np.isfinite(zg) and zg > 0 and zn > 0):
+                continue
+            out[i] = (math.log(zn / zg), (sg / zg) ** 2 + self.config.range_sigma**2, self.config.ground_scale_floor)
+        return out
+
     def stereo_scales(self, ctx: Context, res: StereoResult, tracked: list[dict],
-                      raw: dict) -> dict[int, tuple[float, float]]:
+                      raw: dict) -> dict[int, tuple[float, float, float]]:
         """Per index into ``tracked``: ``ln(lifted / stereo depth)`` of its box and the
         variance of that log ratio, from the stereo product ``res`` of this frame. Left out: boxes
         cut by the border and boxes that overlap a nearer object's box (lower bottom
         edge), whose pixels partly show that object. The stereo statistic is the nearest
         surface's middle (:func:`stages.box_depth.surface_depth`), not a near quantile, which
         disparity noise biases nearer."""
-        if not tracked:
-            return {}
-        boxes = boxes_of(tracked)
-        inter = box_intersection(boxes, boxes)
-        np.fill_diagonal(inter, 0.0)
-        overlapped = ((inter > 0) & (boxes[None, :, 3] > boxes[:, None, 3])).any(axis=1)
-        use = [i for i, o in enumerate(tracked) if not overlapped[i] and not o.get("truncated")]
+        use = unoccluded(tracked)
         if not use:
             return {}
         lifted = Objects.from_rows([raw.get(tracked[i]["key"], tracked[i]) for i in use])
         z_mono, z_stereo, sigma = gated_box_depths(lifted, res.depth, ctx.calib, res, surface_depth)
         out = {}
+        boxes = boxes_of(tracked)
         for i, zm, zs, sg in zip(use, z_mono, z_stereo, sigma):
             if np.isfinite(zs) and zs > 0 and np.isfinite(zm) and zm > 0:
                 sg = box_statistic_sigma(sg, boxes[i], res.scale, res.block_size)
                 # the lifted depth's own frame-to-frame noise adds to the stereo depth's
-                out[i] = (math.log(zm / zs), (sg / zs) ** 2 + self.config.range_sigma**2)
+                out[i] = (math.log(zm / zs), (sg / zs) ** 2 + self.config.range_sigma**2,
+                          self.config.stereo_scale_floor)
         return out
 
     def state_dict(self) -> dict:
@@ -577,6 +604,18 @@ class Motion(Stage):
 
     def load_state(self, state: dict | None) -> None:
         self.classifier.load(state)
+
+
+def unoccluded(objects: list[dict]) -> list[int]:
+    """Indices of the boxes neither cut by the border nor overlapped by a nearer object's
+    box (one with a lower bottom edge): those whose pixels and bottom edge are their own."""
+    if not objects:
+        return []
+    boxes = boxes_of(objects)
+    inter = box_intersection(boxes, boxes)
+    np.fill_diagonal(inter, 0.0)
+    overlapped = ((inter > 0) & (boxes[None, :, 3] > boxes[:, None, 3])).any(axis=1)
+    return [i for i, o in enumerate(objects) if not overlapped[i] and not o.get("truncated")]
 
 
 STATE_COLORS = {"moving": (0, 200, 255), "parked": (255, 160, 0), "stopped": (0, 0, 255), "unknown": (160, 160, 160)}

@@ -35,7 +35,7 @@ def drive(clf, frames, ego_speed, world_xy, cls="car", noise=0.0, dt=0.1, seed=0
         fv = flow(t) if flow else None
         ratio = None
         if stereo is not None:  # ln(lifted / stereo depth): the scale plus the stereo depth's noise
-            ratio = (np.log(scale) + rng.normal(0, stereo), stereo**2)
+            ratio = (np.log(scale) + rng.normal(0, stereo), stereo**2, 0.03)
         tm = clf.update(1, cls, t, z, measurement_cov(z, ORIGIN, 0.05), fv, scale=ratio)
         out.append(label(tm))
     return out
@@ -228,6 +228,19 @@ def test_stereo_scale_tells_a_walker_along_the_road_from_a_person_at_rest(scale)
     assert drive(MotionClassifier(MotionConfig()), 30, 10.0, walk, "person", 0.01, scale=scale,
                  stereo=0.04)[-1] == "moving"
     labels = drive(MotionClassifier(MotionConfig()), 30, 10.0, stand, "person", 0.01, scale=scale, stereo=0.04)
+    assert set(labels[5:]) == {"stopped"}
+
+
+def test_lifted_walker_along_the_road_is_moving_without_stereo():
+    """People's range scale error is the measured 6 %, not their wider height prior's
+    7.5 %: with the ego at 10 m/s, a person walking along at 1.3 m/s and lifted right is
+    moving from lifting alone, and one at rest stays stopped."""
+    clf = MotionClassifier(MotionConfig())
+    assert clf.scale_sigma("person") == clf.scale_sigma("car") == MotionConfig().scale_sigma
+    assert clf.scale_sigma("truck") > MotionConfig().scale_sigma  # pickups to box trucks
+    walk = lambda t: (25.0 + 1.3 * t, -4.0)  # noqa: E731
+    assert drive(MotionClassifier(MotionConfig()), 30, 10.0, walk, "person", 0.01)[-1] == "moving"
+    labels = drive(MotionClassifier(MotionConfig()), 30, 10.0, lambda t: (25.0, -4.0), "person", 0.01)
     assert set(labels[5:]) == {"stopped"}
 
 

@@ -68,7 +68,9 @@ def lift_ground(camera: Camera, boxes: np.ndarray, sizes: np.ndarray, truncated:
                 extra_sigma: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """3D centres ``(N, 3)``, sizes ``(N, 3)``, confidences ``(N,)``, the camera depth
     of the near face ``near_depth (N,)`` of road objects and its expected error
-    ``near_sigma (N,)`` (m).
+    ``near_sigma (N,)`` (m), and the ground cue alone: ``ground_depth (N,)`` (NaN where
+    there is none) and its expected error ``ground_sigma (N,)`` (m; it errs apart from the
+    class size prior, so a track can measure its scale error of lifting against it).
 
     Each object is a box of its class size aligned with the road. The depth of its near
     face comes from two cues fused by their expected errors: the bottom edge on the ground
@@ -86,7 +88,8 @@ def lift_ground(camera: Camera, boxes: np.ndarray, sizes: np.ndarray, truncated:
     n = len(boxes)
     if n == 0:
         return {"center": np.zeros((0, 3)), "size": np.zeros((0, 3)), "confidence": np.zeros(0),
-                "near_depth": np.zeros(0), "near_sigma": np.zeros(0)}
+                "near_depth": np.zeros(0), "near_sigma": np.zeros(0), "ground_depth": np.zeros(0),
+                "ground_sigma": np.zeros(0)}
     k = camera.intrinsics
     hc = camera.height
     x1, y1, x2, y2 = boxes.T
@@ -136,7 +139,8 @@ def lift_ground(camera: Camera, boxes: np.ndarray, sizes: np.ndarray, truncated:
     centre = np.column_stack((foot[:, :2], sizes[:, 2] / 2))
     near_sigma = 1.0 / np.sqrt(w_sum)
     conf = np.clip(1.0 - near_sigma / z_near / 0.25, 0.05, 1.0) * np.where(truncated, 0.6, 1.0)
-    return {"center": centre, "size": sizes, "confidence": conf, "near_depth": z_near, "near_sigma": near_sigma}
+    return {"center": centre, "size": sizes, "confidence": conf, "near_depth": z_near, "near_sigma": near_sigma,
+            "ground_depth": np.where(use_ground, z_g, np.nan), "ground_sigma": np.sqrt(var_g)}
 
 
 def lift_mounted(camera: Camera, boxes: np.ndarray, mount_height: float, part_height: float | np.ndarray,

@@ -23,7 +23,8 @@ PRODUCTS: dict[str, str] = {
     "disparity": "twin.products.StereoResult: disparity, depth and point cloud of the rectified pair (stage stereo)",
     "lifted": "twin.objects.Objects: each object's ground-plane lifting before any refinement, by key: "
               "center, size, confidence (ego frame, m) and near_depth, near_sigma (camera depth of the near "
-              "face and its error, m) (stage lift)",
+              "face and its error, m), ground_depth, ground_sigma (the same from the bottom edge on the road "
+              "alone, NaN where there is none) (stage lift)",
     "ground": "twin.products.GroundPlane: the road plane under the ego this frame (pitch, roll of the camera "
               "to it, camera height), smoothed over time; lifting, lanes and motion use it (stage ego)",
     "coco_signs": "twin.objects.Objects: the detector's COCO stop-sign boxes and scores, which the signs stage "
