@@ -228,7 +228,7 @@ def test_tracking_keeps_ids_and_survives_a_missed_frame(tmp_path):
     assert ids[0] == [0, 1] and all(i == [0, 1] for i in ids)  # the missed frame keeps its tracks
     assert frames[3]["lanes"][0]["confidence"] < frames[2]["lanes"][0]["confidence"]
     assert frames[5]["debug"]["lanes/mask"] == "debug/lanes/mask/000005.png"
-    assert (out / "debug/lanes/bev/000005.png").is_file()
+    assert (out / "debug/lanes/bev/000005.jpg").is_file()
     # resume from the checkpoint: byte-identical frames
     before = (out / "frames/000005.json").read_bytes()
     (out / "frames/000005.json").unlink()

@@ -1,6 +1,8 @@
 import json
+import time
 from dataclasses import dataclass
 
+import numpy as np
 import pytest
 
 from twin.errors import InputError
@@ -82,12 +84,12 @@ def test_run_writes_frames_fragments_and_timings(source, tmp_path):
     assert frame["objects"][0]["cls"] == "car" and "key" not in frame["objects"][0]  # merged, no keys
     # a fragment holds only its stage's fields, by key
     assert json.loads((out / "stages/count/000004.json").read_text()) == {"objects": [{"key": 0, "track_id": 4}]}
-    assert frame["debug"] == {"bright/half": "debug/bright/half/000004.png"}
-    assert (out / "debug/bright/half/000004.png").is_file()
+    assert frame["debug"] == {"bright/half": "debug/bright/half/000004.jpg"}  # colour: JPEG
+    assert (out / "debug/bright/half/000004.jpg").is_file()
     assert (out / "stages/bright/000004.json").is_file()
     run = json.loads((out / "run.json").read_text())
     assert run["status"] == "done"
-    assert set(run["timings_ms"]) == {"bright", "count", "runner"}
+    assert set(run["timings_ms"]) == {"bright", "count", "runner", "debug"}
 
 
 def test_resume_restores_deleted_frames_byte_identical(source, tmp_path):
@@ -157,3 +159,30 @@ class Broken(Stage):
 def test_schema_breaking_fragment_is_reported(source, tmp_path):
     with pytest.raises(StageError, match="frame 0: .* breaks the scene schema at 'objects.0.cls'"):
         Runner(source, tmp_path / "run", [Broken()]).run(progress=False)
+
+
+class SlowDrawing(Stage):
+    """A cheap stage whose debug image is slow to draw (a lazy callable)."""
+
+    name = "slow_drawing"
+    provides = ("objects",)
+
+    def process(self, ctx):
+        def draw():
+            time.sleep(0.05)
+            return np.zeros((8, 8), np.uint8)
+        ctx.debug("mask", draw)
+        return {"objects": []}
+
+
+def test_debug_drawing_is_timed_apart_from_the_stage(source, tmp_path):
+    out = tmp_path / "run"
+    summary = Runner(source, out, [SlowDrawing()], debug=True).run(progress=False)
+    t = summary.timings
+    assert t["slow_drawing"]["p50_ms"] < 20 and t["debug"]["p50_ms"] >= 50
+    assert t["runner"]["p50_ms"] < 40  # nor in the runner's overhead
+    frame = json.loads((out / "frames" / "000000.json").read_text())
+    assert frame["debug"] == {"slow_drawing/mask": "debug/slow_drawing/mask/000000.png"}  # a mask: PNG
+    assert not (tmp_path / "plain").exists()
+    Runner(source, tmp_path / "plain", [SlowDrawing()]).run(progress=False)  # debug off: never drawn
+    assert json.loads((tmp_path / "plain/frames/000000.json").read_text())["debug"] == {}

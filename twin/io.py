@@ -82,9 +82,12 @@ def write_json(path: str | Path, obj: Any) -> None:
     atomic_write_text(path, dumps(obj))
 
 
-def write_image(path: str | Path, image: np.ndarray) -> None:
+def write_image(path: str | Path, image: np.ndarray, jpeg_quality: int = 95) -> None:
+    """Write ``image`` atomically, encoded by the file's suffix (PNG without one)."""
     path = Path(path)
-    ok, buf = cv2.imencode(path.suffix or ".png", image)
+    suffix = path.suffix.lower() or ".png"
+    params = [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality] if suffix in (".jpg", ".jpeg") else []
+    ok, buf = cv2.imencode(suffix, image, params)
     if not ok:
         raise ValueError(f"could not encode image for {path}")
     atomic_write_bytes(path, buf.tobytes())

@@ -7,7 +7,7 @@ Run folder::
     RUN_DIR/stages/STAGE/NNNNNN.json    each stage's fragment of that frame
     RUN_DIR/state/NNNNNN.json           state of stateful stages after the frame (resume; data, no code)
     RUN_DIR/inputs/NNNNNN.json          name, size and mtime of the files the frame was made from
-    RUN_DIR/debug/STAGE/NAME/NNNNNN.png debug images (with debug on)
+    RUN_DIR/debug/STAGE/NAME/NNNNNN.jpg debug images (with debug on; masks .png)
     RUN_DIR/files/STAGE/NAME/NNNNNN.*   side files for the viewers (e.g. stereo point clouds)
     RUN_DIR/images/NNNNNN.jpg           frames of video sources (image sources are referenced)
 
@@ -28,8 +28,10 @@ import socket
 import sys
 import time
 import traceback
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from pydantic import ValidationError
@@ -44,6 +46,8 @@ from .state import decode, encode
 from .plan import merge_fragment, order_stages, providers, scene_document
 from .products import PRODUCTS
 from .stage import Context, FrameInput, MissingProduct, Stage
+
+DEBUG_JPEG_QUALITY = 88  # debug images are for looking at: a 1280x960 frame is ~0.2 MB, not ~1.5 as PNG
 
 
 class StageError(Exception):
@@ -264,14 +268,25 @@ class Runner:
                     self._process(j, advance={stage.name}, write=False)
         self._state_at[stage.name] = i - 1
 
-    def _debug_sink(self, stage: Stage, i: int, frag_debug: dict[str, str]):
+    def _debug_sink(self, stage: Stage, pending: list[tuple[str, Any]]):
+        """Debug images are only noted while the stage runs: they are drawn and written after
+        it, timed in their own row, so drawing never counts in the stage's ms."""
         def sink(name: str, image) -> None:
-            if not self.debug:
-                return
-            rel = Path("debug") / stage.name / name / f"{frame_name(i)}.png"
-            write_image(self.out / rel, image() if callable(image) else image)
-            frag_debug[f"{stage.name}/{name}"] = rel.as_posix()
+            if self.debug:
+                pending.append((name, image))
         return sink
+
+    def _write_debug(self, stage: Stage, i: int, pending: list[tuple[str, Any]]) -> dict[str, str]:
+        """Draw and write a stage's debug images of frame ``i``: colour as JPEG (a debug run
+        stays a few MB a frame), single-channel masks as PNG (lossless, and small)."""
+        written: dict[str, str] = {}
+        for name, image in pending:
+            img = image() if callable(image) else image
+            suffix = ".png" if img.ndim == 2 else ".jpg"
+            rel = Path("debug") / stage.name / name / f"{frame_name(i)}{suffix}"
+            write_image(self.out / rel, img, DEBUG_JPEG_QUALITY)
+            written[f"{stage.name}/{name}"] = rel.as_posix()
+        return written
 
     def _file_sink(self, stage: Stage, i: int, frag_files: dict[str, str]):
         def sink(name: str, suffix: str, data: bytes) -> None:
@@ -285,19 +300,40 @@ class Runner:
         """The stage's fragment of frame ``f`` and the products it handed over; with
         ``sinks`` False (a product recomputed on resume) debug images and side files are
         not written again."""
-        frag_debug: dict[str, str] = {}
+        pending: list[tuple[str, Any]] = []
         frag_files: dict[str, str] = {}
         ctx = Context(f, prev, scene, products, stage=stage.name, providers=self._product_owner)
         if sinks:
-            ctx.debug = self._debug_sink(stage, f.index, frag_debug)
+            ctx.debug = self._debug_sink(stage, pending)
             ctx.save = self._file_sink(stage, f.index, frag_files)
         if stage.needs_image and f.load_image is not None:
             f.image  # noqa: B018 - decode outside the stage's timing (it is I/O)
             if stage.needs_right and f.load_right is not None:
                 f.right  # noqa: B018
         t0 = time.perf_counter()
+        frag = self._guarded(stage, f, lambda: stage.process(ctx))
+        ms = (time.perf_counter() - t0) * 1e3
+        self.timings.add(stage.name, ms)
+        self._stage_ms += ms
+        undeclared = sorted(set(ctx.provided) - set(stage.provides))
+        if undeclared:
+            raise StageError(f"stage '{stage.name}' provided {', '.join(undeclared)}, which it does not declare")
+        frag = dict(frag)
+        if pending:
+            t0 = time.perf_counter()
+            frag["debug"] = self._guarded(stage, f, lambda: self._write_debug(stage, f.index, pending))
+            ms = (time.perf_counter() - t0) * 1e3
+            self.timings.add("debug", ms)
+            self._stage_ms += ms  # not the runner's overhead either
+        if frag_files:
+            frag["files"] = frag_files
+        return frag, ctx.provided
+
+    def _guarded(self, stage: Stage, f: FrameInput, call: Callable[[], Any]) -> Any:
+        """``call()``, with a failure reported as the stage's on this frame (one line, the
+        traceback in the run folder's error.log); bad input and missing products as such."""
         try:
-            frag = stage.process(ctx)
+            return call()
         except InputError:
             raise
         except MissingProduct as e:
@@ -311,18 +347,6 @@ class Runner:
                 where = "no traceback: the run folder takes no more files"
             raise StageError(f"stage '{stage.name}' failed on frame {f.index}: {type(e).__name__}: {said} "
                              f"({where})") from None
-        ms = (time.perf_counter() - t0) * 1e3
-        self.timings.add(stage.name, ms)
-        self._stage_ms += ms
-        undeclared = sorted(set(ctx.provided) - set(stage.provides))
-        if undeclared:
-            raise StageError(f"stage '{stage.name}' provided {', '.join(undeclared)}, which it does not declare")
-        frag = dict(frag)
-        if frag_debug:
-            frag["debug"] = frag_debug
-        if frag_files:
-            frag["files"] = frag_files
-        return frag, ctx.provided
 
     def _recompute(self, i: int, run: set[str]) -> set[str]:
         """Stages whose fragments of frame ``i`` exist but that must run again because a

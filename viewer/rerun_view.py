@@ -25,7 +25,7 @@ Entity tree (Z-up world = the ego frame of the first frame; timelines ``frame`` 
     world/ego/points/NAME                   point clouds the stages left in ``Frame.files`` (PLY)
     world/ego/traffic_lights[/lamp]         housings coloured by state with labels, the lit lamp
     world/ego/signs                         sign plates with their value
-    debug/STAGE/NAME                        per-stage debug images (decoded, re-encoded as PNG)
+    debug/STAGE/NAME                        per-stage debug images (decoded, re-encoded like the camera)
     events                                  TextLog of the frame's events
     plots/ego_speed                         Scalars
     plots/lead_gap                          Scalars (the lead's distance, m)
@@ -494,7 +494,7 @@ class RecordingWriter:
     def _debug(self, frame) -> None:
         rr = self.rr
         for name, path in self.run.debug_paths(frame).items():
-            enc = encode_image(path, "keep" if self.image_format != "none" else "none")
+            enc = encode_image(path, self.image_format)  # JPEG by default: a debug run's recording stays a few MB a frame
             if enc is not None:
                 self.rec.log(f"debug/{name}", rr.EncodedImage(contents=enc[0], media_type=enc[1]))
 
