@@ -22,7 +22,8 @@ def assert_one_line_error(res, needle):
     assert "Traceback" not in res.stderr
 
 
-@pytest.mark.parametrize("command", ["demo", "run", "synth", "calibrate", "validate", "view", "eval", "schema"])
+@pytest.mark.parametrize("command", ["demo", "run", "synth", "calibrate", "validate", "view", "render", "eval",
+                                     "schema"])
 def test_every_command_has_help(command):
     res = twin(command, "--help")
     assert res.returncode == 0 and "usage: twin" in res.stdout

@@ -11,6 +11,7 @@ from pathlib import Path
 from . import __version__
 from .errors import InputError
 from .runner import StageError
+from .units import DEFAULT_UNITS, SPEED_UNITS
 
 def _stage_registry():
     from twin.stages import STAGES
@@ -181,14 +182,25 @@ def cmd_view(args: argparse.Namespace) -> int:
         from .viewer.viser_view import serve
 
         serve(args.run_dir, host=args.host, port=args.port if args.port is not None else 8080,
-              frames_dir=args.frames_dir, play=args.play)
+              frames_dir=args.frames_dir, play=args.play, units=args.units)
         return 0
     if args.save and args.serve:
         raise InputError("choose one of --save FILE.rrd and --serve")
     from .viewer.rerun_view import view
 
     return view(args.run_dir, save=args.save, serve=args.serve, host=args.host, port=args.port,
-                frames_dir=args.frames_dir, image_format=args.image_format)
+                frames_dir=args.frames_dir, image_format=args.image_format, units=args.units)
+
+
+def cmd_render(args: argparse.Namespace) -> int:
+    from .viewer.video import render_run
+
+    stats = render_run(args.run_dir, args.out, fps=args.fps, width=args.width, units=args.units,
+                       frames_dir=args.frames_dir, progress=not args.quiet)
+    w, h = stats.size
+    print(f"wrote {stats.path}: {stats.frames} frames, {w}x{h} at {stats.fps:g} fps, "
+          f"{stats.ms_per_frame:.1f} ms/frame")
+    return 0
 
 
 def cmd_schema(args: argparse.Namespace) -> int:
@@ -286,7 +298,23 @@ def parser() -> argparse.ArgumentParser:
                    help="camera images in the recording: JPEG, lossless PNG of the decoded pixels (keep), "
                         "or none (default: %(default)s)")
     w.add_argument("--play", action="store_true", help="Viser: start playing at once")
+    w.add_argument("--units", choices=tuple(SPEED_UNITS), default=DEFAULT_UNITS,
+                   help="speeds in labels and panels: m/s, km/h or mph (the scene keeps m/s; default: %(default)s)")
     w.set_defaults(func=cmd_view)
+
+    rd = sub.add_parser("render", help="write a run as an annotated video: the camera beside a bird's-eye view",
+                        formatter_class=fmt,
+                        epilog="example:\n  twin render RUN --out RUN.mp4 --units kmh --width 1280")
+    rd.add_argument("run_dir", help="run folder (frames/), or a 'twin synth' folder (truth/)")
+    rd.add_argument("--out", required=True, metavar="VIDEO.mp4", help="video to write (MPEG-4, mp4v)")
+    rd.add_argument("--fps", type=float, help="frame rate of the video (default: the run's)")
+    rd.add_argument("--width", type=int, help="width of the video in px, camera and bird's-eye view together "
+                                              "(default: the camera image at its own size)")
+    rd.add_argument("--units", choices=tuple(SPEED_UNITS), default=DEFAULT_UNITS,
+                    help="speeds shown: m/s, km/h or mph (default: %(default)s)")
+    rd.add_argument("--frames-dir", help="frame folder inside RUN_DIR (default: frames/, else truth/)")
+    rd.add_argument("--quiet", action="store_true", help="no progress bar")
+    rd.set_defaults(func=cmd_render)
 
     sc = sub.add_parser("schema", help="print the scene JSON Schema")
     sc.set_defaults(func=cmd_schema)

@@ -47,6 +47,8 @@ INDICATOR_LIT = (255, 160, 0)
 VELOCITY = (0, 200, 255)
 SKELETON = (255, 230, 60)
 HIGHLIGHT = (255, 255, 255)
+WARNING = (205, 35, 35)  # banner of the events that ask the driver to act (twin.vocab.WARNING_EVENTS)
+NOTICE = (40, 70, 125)  # banner of the events that only inform
 
 # the neutral grey that assets/make_meshes.py paints tintable body panels with
 MESH_BODY_GREY = (205, 205, 205)

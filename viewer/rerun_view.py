@@ -27,7 +27,7 @@ Entity tree (Z-up world = the ego frame of the first frame; timelines ``frame`` 
     world/ego/signs                         sign plates with their value
     debug/STAGE/NAME                        per-stage debug images (decoded, re-encoded as PNG)
     events                                  TextLog of the frame's events
-    plots/ego_speed                         Scalars
+    plots/ego_speed                         Scalars (in the --units chosen, m/s by default)
     plots/lead_gap                          Scalars (the lead's distance, m)
 
 Static assets (meshes, annotation, view coordinates) are logged once; per frame only
@@ -57,6 +57,7 @@ import numpy as np
 
 from twin import palette
 from twin.errors import InputError
+from twin.units import DEFAULT_UNITS, check_units, to_units
 from twin.vocab import WARNING_EVENTS
 
 from .run_folder import (FOLLOW_EYE, LABEL_LIFT, MESH_FOR_SIGN, MeshLibrary, Odometry, RunFolder, bind_address,
@@ -196,9 +197,11 @@ class RecordingWriter:
     one-per-frame items are logged directly."""
 
     def __init__(self, rec, run: RunFolder, *, meshes: MeshLibrary | None = None,
-                 image_format: str = "jpeg", jpeg_quality: int = 85, flush_every: int = 100) -> None:
+                 image_format: str = "jpeg", jpeg_quality: int = 85, flush_every: int = 100,
+                 units: str = DEFAULT_UNITS) -> None:
         if image_format not in IMAGE_FORMATS:
             raise ValueError(f"image_format must be one of {IMAGE_FORMATS}, got {image_format!r}")
+        self.units = check_units(units)  # of the speeds in labels and the ego speed plot
         self.rr = _rr()
         self.rec = rec
         self.run = run
@@ -295,7 +298,7 @@ class RecordingWriter:
         rec.log("world/ego", rr.Transform3D(translation=pose.translation,
                                             quaternion=rr.Quaternion(xyzw=yaw_quat_xyzw(pose.yaw))))
         if frame.ego.speed is not None:
-            rec.log("plots/ego_speed", rr.Scalars(frame.ego.speed))
+            rec.log("plots/ego_speed", rr.Scalars(to_units(frame.ego.speed, self.units)))
         if frame.lead is not None:
             rec.log("plots/lead_gap", rr.Scalars(frame.lead.distance))
         self._camera(frame)
@@ -371,11 +374,11 @@ class RecordingWriter:
             has_mesh = mesh_name is not None and self._mesh_entity(
                 f"world/ego/meshes/{cls}", mesh_name, lambda m, c=color: m.tinted(c))
             in3d = [o for o in objs if o.center is not None]
-            labels = [object_label(o) for o in objs]
+            labels = [object_label(o, self.units) for o in objs]
             if in3d:
                 centers = np.array([o.center for o in in3d], f32)
                 sizes = np.array([object_size(o, nominal) for o in in3d], f32)
-                lab = [object_label(o) for o in in3d]
+                lab = [object_label(o, self.units) for o in in3d]
                 self._row(base, "Boxes3D",
                           # the labels are drawn above the boxes (below), not over the meshes
                           style={"colors": [color], "show_labels": False, "radii": [0.025],
@@ -505,14 +508,6 @@ class RecordingWriter:
                          static=True)
 
 
-def frame_rate(run: RunFolder, sample: int = 20) -> float | None:
-    """Frames per second from the first timestamps (for the time panel's playback)."""
-    t = [run[i].timestamp for i in range(min(sample, len(run)))]
-    dt = np.diff(t)
-    dt = dt[dt > 0]
-    return float(round(1.0 / np.median(dt), 3)) if len(dt) else None
-
-
 def debug_names(run: RunFolder, sample: int = 5) -> list[str]:
     """Debug image names in the first frames (for the blueprint's tabs)."""
     names: list[str] = []
@@ -531,8 +526,10 @@ def _file_mode() -> int:
 
 def record_run(run_dir: str | Path, out_rrd: str | Path, *, frames_dir: str | None = None,
                image_format: str = "jpeg", limit: int | None = None, play_state: str | None = None,
-               panels: str = "collapsed", recording_id: str | None = None) -> RecordingStats:
+               panels: str = "collapsed", recording_id: str | None = None,
+               units: str = DEFAULT_UNITS) -> RecordingStats:
     """Write a run folder as a ``.rrd`` recording with its blueprint; returns sizes and times.
+    Speeds are shown in ``units`` (:mod:`twin.units`; the scene keeps m/s).
     The file is written under a fresh temporary name beside ``out_rrd`` and renamed into
     place; an output that cannot be written is an InputError."""
     rr = _rr()
@@ -558,8 +555,8 @@ def record_run(run_dir: str | Path, out_rrd: str | Path, *, frames_dir: str | No
             os.close(fd)
         rec = rr.RecordingStream(APP_ID, recording_id=recording_id or f"twin-{run.name}", send_properties=False)
         rec.save(tmp, default_blueprint=blueprint(debug_names(run), play_state=play_state, panels=panels,
-                                                  fps=frame_rate(run)))
-        w = RecordingWriter(rec, run, image_format=image_format)
+                                                  fps=run.frame_rate()))
+        w = RecordingWriter(rec, run, image_format=image_format, units=units)
         w.log_static()
         n = len(run) if limit is None else min(limit, len(run))
         t1 = time.perf_counter()
@@ -772,7 +769,8 @@ def _writable(folder: Path) -> bool:
 
 
 def view(run_dir: str | Path, *, save: str | Path | None = None, serve: bool = False, host: str = "127.0.0.1",
-         port: int | None = None, frames_dir: str | None = None, image_format: str = "jpeg") -> int:
+         port: int | None = None, frames_dir: str | None = None, image_format: str = "jpeg",
+         units: str = DEFAULT_UNITS) -> int:
     """``twin view RUN_DIR --rerun``: write the recording (``--save FILE`` or RUN_DIR/twin.rrd;
     a temporary folder when RUN_DIR is read-only), then serve it to the browser (``--serve``),
     open the native viewer (with a display), or print the commands that open it."""
@@ -790,7 +788,7 @@ def view(run_dir: str | Path, *, save: str | Path | None = None, serve: bool = F
             out = tmp_dir / "twin.rrd"
             print(f"{run_dir} is read-only: writing the recording to {out}", flush=True)
     try:
-        stats = record_run(run_dir, out, frames_dir=frames_dir, image_format=image_format)
+        stats = record_run(run_dir, out, frames_dir=frames_dir, image_format=image_format, units=units)
         print(f"wrote {out}: {stats.frames} frames, {stats.bytes / 2**20:.1f} MiB "
               f"({stats.kib_per_frame:.1f} KiB/frame), {stats.ms_per_frame:.1f} ms/frame", flush=True)
         if serve:

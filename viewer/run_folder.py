@@ -33,6 +33,7 @@ from twin import palette
 from twin.errors import InputError
 from twin.geometry import rot_z
 from twin.schema import Frame, Keypoint, Lane, Object, load_frame
+from twin.units import DEFAULT_UNITS, speed_label, speed_text, to_units
 from twin.vocab import COCO_KEYPOINTS, COCO_SKELETON, DASH_LENGTH, DASH_PERIOD, MOTOR_VEHICLES
 
 FRAME_DIRS = ("frames", "truth")
@@ -73,12 +74,14 @@ class RunFolder:
         """The i-th frame file (position in the folder, not ``Frame.index``)."""
         f = self._cache.get(i)
         if f is None:
-            try:
-                f = load_frame(self.paths[i])
-            except ValueError as e:
-                raise InputError(f"{self.paths[i]} is not a valid scene frame: {str(e).splitlines()[0]}") from None
-            self._cache[i] = f
+            f = self._cache[i] = self._load(i)
         return f
+
+    def _load(self, i: int) -> Frame:
+        try:
+            return load_frame(self.paths[i])
+        except ValueError as e:
+            raise InputError(f"{self.paths[i]} is not a valid scene frame: {str(e).splitlines()[0]}") from None
 
     def __iter__(self) -> Iterator[Frame]:
         for i in range(len(self)):
@@ -86,8 +89,8 @@ class RunFolder:
 
     def frames(self, keep: bool = False) -> Iterator[Frame]:
         """Frames in order; with ``keep`` False they are not cached (long runs)."""
-        for i, p in enumerate(self.paths):
-            yield self._cache.get(i) or (self[i] if keep else load_frame(p))
+        for i in range(len(self.paths)):
+            yield self._cache.get(i) or (self[i] if keep else self._load(i))
 
     @cached_property
     def real_root(self) -> Path:
@@ -183,6 +186,14 @@ class RunFolder:
     @property
     def name(self) -> str:
         return self.root.resolve().name
+
+    def frame_rate(self, sample: int = 20) -> float | None:
+        """Frames per second from the first frames' timestamps (median step; None when they
+        do not advance)."""
+        t = [self[i].timestamp for i in range(min(sample, len(self)))]
+        dt = np.diff(t)
+        dt = dt[dt > 0]
+        return float(round(1.0 / np.median(dt), 3)) if len(dt) else None
 
     @cached_property
     def timing_note(self) -> str | None:
@@ -741,11 +752,12 @@ def lamp_size(obj_cls: str) -> float:
     return 0.16 if obj_cls == "motorcycle" else 0.3
 
 
-def object_label(obj: Object) -> str:
+def object_label(obj: Object, units: str = DEFAULT_UNITS) -> str:
+    """Class, track id and speed (in ``units``, :mod:`twin.units`) or else the motion state."""
     tid = f"#{obj.track_id}" if obj.track_id is not None else "#?"
     parts = [f"{obj.cls} {tid}"]
     if obj.speed is not None:
-        parts.append(f"{obj.speed:.1f} m/s")
+        parts.append(speed_text(obj.speed, units))
     elif obj.motion != "unknown":
         parts.append(obj.motion)
     return " ".join(parts)
@@ -773,8 +785,8 @@ def sign_label(sign) -> str:
     return sign.text or sign.kind.replace("_", " ")
 
 
-def object_info(obj: Object) -> str:
-    """Markdown for the info panel."""
+def object_info(obj: Object, units: str = DEFAULT_UNITS) -> str:
+    """Markdown for the info panel; the speed in ``units``."""
     def fmt(v, unit=""):
         if v is None:
             return "–"
@@ -782,10 +794,11 @@ def object_info(obj: Object) -> str:
             return "(" + ", ".join(f"{x:.2f}" for x in v) + ")" + unit
         return f"{v:.2f}{unit}" if isinstance(v, float) else f"{v}{unit}"
 
+    speed = None if obj.speed is None else to_units(obj.speed, units)
     rows = [("class", f"{obj.cls}" + (f" / {obj.subclass}" if obj.subclass != "unknown" else "")),
             ("track", fmt(obj.track_id)), ("score", fmt(obj.score)),
             ("centre", fmt(obj.center, " m")), ("size", fmt(obj.size, " m")),
-            ("yaw", fmt(obj.yaw, " rad")), ("speed", fmt(obj.speed, " m/s")),
+            ("yaw", fmt(obj.yaw, " rad")), ("speed", fmt(speed, f" {speed_label(units)}")),
             ("motion", obj.motion), ("brake", obj.brake), ("indicator", obj.indicator),
             ("3D confidence", fmt(obj.confidence))]
     if obj.center is not None:
@@ -797,7 +810,7 @@ def object_info(obj: Object) -> str:
 DOUBLE_OFFSET = 0.12  # m either side of the centre line
 
 
-def _resample(points: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:
+def resample_polyline(points: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:
     """Polyline resampled every ``step`` m; returns points and their arc length."""
     seg = np.linalg.norm(np.diff(points[:, :2], axis=0), axis=1)
     s = np.concatenate([[0.0], np.cumsum(seg)])
@@ -822,7 +835,7 @@ def offset_polyline(points: np.ndarray, d: float) -> np.ndarray:
 def dash_strips(points: np.ndarray, station0: float) -> list[np.ndarray]:
     """Cut a polyline into dashes. ``station0`` is the world arc length of its first point,
     so the paint stays put on the road while the ego drives along."""
-    pts, s = _resample(points, 0.5)
+    pts, s = resample_polyline(points, 0.5)
     if len(pts) < 2:
         return []
     first = math.floor((station0 + s[0]) / DASH_PERIOD) * DASH_PERIOD - station0
@@ -912,14 +925,14 @@ def lane_band(left: np.ndarray | None, right: np.ndarray | None, *, margin: floa
     return v.astype(np.float32), f.astype(np.uint32)
 
 
-def lead_label(lead) -> str:
-    """One line on the lead (``twin.schema.Lead``): what, how far, how fast it closes."""
+def lead_label(lead, units: str = DEFAULT_UNITS) -> str:
+    """One line on the lead (``twin.schema.Lead``): what, how far, how fast it closes (in ``units``)."""
     if lead is None:
         return "no lead"
     who = f"{lead.cls} #{lead.track_id}" if lead.track_id is not None else lead.cls
     out = f"lead {who} at {lead.distance:.1f} m"
     if lead.closing_speed is not None:
-        out += f" · closing {lead.closing_speed:+.1f} m/s"
+        out += f" · closing {speed_text(lead.closing_speed, units, signed=True)}"
     if lead.ttc is not None:
         out += f" · TTC {lead.ttc:.1f} s"
     return out

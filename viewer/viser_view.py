@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from twin import palette
+from twin.units import DEFAULT_UNITS, check_units, speed_text
 from twin.vocab import MOTOR_VEHICLES, WARNING_EVENTS
 
 from .run_folder import (FOLLOW_EYE, LABEL_LIFT, LAMP_SLOTS, MESH_FOR_CLASS, MESH_FOR_SIGN, EgoPose, MeshLibrary,
@@ -101,8 +102,10 @@ class ViserTwin:
 
     def __init__(self, run: RunFolder | str | Path, *, host: str = "127.0.0.1", port: int = 8080,
                  frames_dir: str | None = None, meshes: MeshLibrary | None = None, verbose: bool = False,
-                 camera_image: bool = True) -> None:
+                 camera_image: bool = True, units: str = DEFAULT_UNITS) -> None:
         import viser
+
+        self.units = check_units(units)  # of the speeds in labels and panels
 
         check_port(port)  # viser's server thread would die on it and leave the caller waiting
         ip = bind_address(host)  # likewise for a host that does not resolve
@@ -516,7 +519,7 @@ class ViserTwin:
             else:
                 self._set(t.body, "scale", (L, W, H))
             self._set(t.label, "position", (0.0, 0.0, H / 2 + LABEL_LIFT))
-            self._set(t.label, "text", object_label(o))
+            self._set(t.label, "text", object_label(o, self.units))
             if t.lamps:
                 lit = lamps_lit(o, frame.timestamp)
                 offs = lamp_offsets((L, W, H))
@@ -601,7 +604,7 @@ class ViserTwin:
             return
         item = t.item
         if hasattr(item, "cls"):
-            text = f"**{object_label(item)}**\n\n" + object_info(item)
+            text = f"**{object_label(item, self.units)}**\n\n" + object_info(item, self.units)
         elif hasattr(item, "state"):
             text = f"**{light_label(item)}**\n\n- **position**: {item.position}\n- **arrow**: {item.arrow}"
         else:
@@ -609,14 +612,13 @@ class ViserTwin:
         self.picked.content = text
 
     def _info(self, i: int, frame) -> None:
-        ego = frame.ego
-        speed = f"{ego.speed:.1f} m/s" if ego.speed is not None else "–"
         events = "".join(f"\n- {e.kind}: {e.message}" for e in frame.events)
         self.banner.content = "  \n".join(f"**⚠ {e.message}**" for e in frame.events if e.kind in WARNING_EVENTS)
         self.info.content = (f"**frame {frame.index}** ({i + 1}/{len(self.frames)}) · t = {frame.timestamp:.2f} s  \n"
-                             f"ego {speed} · {len(frame.objects)} objects · {len(frame.lanes)} lanes · "
+                             f"ego {speed_text(frame.ego.speed, self.units)} · {len(frame.objects)} objects · "
+                             f"{len(frame.lanes)} lanes · "
                              f"{len(frame.traffic_lights)} lights · {len(frame.signs)} signs  \n"
-                             f"{lead_label(frame.lead)}{events}"
+                             f"{lead_label(frame.lead, self.units)}{events}"
                              + (f"  \n*{self.run.timing_note}*" if self.run.timing_note else ""))
         if self.selected:
             self._show_pick()
@@ -675,9 +677,9 @@ class HeadlessClient:
 
 
 def serve(run_dir: str | Path, *, host: str = "127.0.0.1", port: int = 8080, frames_dir: str | None = None,
-          play: bool = False) -> None:
-    """Serve a run folder until interrupted."""
-    twin = ViserTwin(run_dir, host=host, port=port, frames_dir=frames_dir, verbose=False)
+          play: bool = False, units: str = DEFAULT_UNITS) -> None:
+    """Serve a run folder until interrupted; speeds shown in ``units`` (:mod:`twin.units`)."""
+    twin = ViserTwin(run_dir, host=host, port=port, frames_dir=frames_dir, verbose=False, units=units)
     print(f"twin viser: {len(twin.frames)} frames of {twin.run.root} at {twin.url}  (Ctrl-C to stop)", flush=True)
     if play:
         twin.set_playing(True)
