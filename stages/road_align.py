@@ -48,6 +48,7 @@ class RoadView:
         w, h = round(k.width * scale), round(k.height * scale)
         Kd = k.K.copy()
         Kd[:2] *= scale
+        Kd[:2, 2] += 0.5 * scale - 0.5  # pixel centres at integer coordinates, before and after the resize
         maps = None
         if k.distorted:
             maps = cv2.initUndistortRectifyMap(Kd, np.asarray(k.dist), None, Kd, (w, h), cv2.CV_32FC1)
@@ -100,24 +101,39 @@ def road_distance(prev: np.ndarray, cur: np.ndarray, view: RoadView, keep: np.nd
     if np.count_nonzero(mask) < 500:
         return None
     K, Kinv = view.K, np.linalg.inv(view.K)
-    shift = np.array([[1.0, 0, 0], [0, 1.0, v0], [0, 0, 1.0]])  # crop pixels -> view pixels
-    w = hc.shape[1]
-    left = np.zeros(mask.shape, bool)
-    left[:, : int(round(K[0, 2]))] = True  # the road left of the camera's column
+    # only the road's pixels are mapped and sampled (not whole warped images), the left
+    # half's first: each half's sums come from one slice
+    ys, xs = np.nonzero(mask[::2, ::2])  # every other pixel: the high-passed texture is ~2 px wide
+    ys, xs = ys * 2, xs * 2
+    on_left = xs < int(round(K[0, 2]))  # the road left of the camera's column
+    order = np.argsort(~on_left, kind="stable")
+    ys, xs, n_left = ys[order], xs[order], int(on_left.sum())
+    pts = np.stack((xs.astype(np.float64), ys + float(v0), np.ones(len(xs))))  # view pixels (3, N)
+    b = hc[ys, xs].astype(np.float64)
+    cols = 1024  # cv2.remap takes maps under 32767 px a side: the samples as rows of 1024
+    rows = -(-len(xs) // cols)
+
+    def sample(H: np.ndarray) -> np.ndarray:
+        q = H @ pts
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = np.full((2, rows * cols), -1.0, np.float32)
+            uv[:, : len(xs)] = q[:2] / q[2]
+        got = cv2.remap(hp, uv[0].reshape(rows, cols), uv[1].reshape(rows, cols), cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_CONSTANT, borderValue=float("nan"))
+        return got.ravel()[: len(xs)].astype(np.float64)
 
     def scores(ds: np.ndarray) -> np.ndarray:
         """NCC per distance of the whole road, its left and its right half: ``(len(ds), 3)``
         (-1 where a part has too few pixels). The halves' sums make the whole's."""
         out = np.full((len(ds), 3), -1.0)
         for i, d in enumerate(ds):
-            H = K @ (R + np.outer(move(float(d)), normal) / height) @ Kinv
-            warped = cv2.warpPerspective(hp, H @ shift, (w, v1 - v0), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                         borderMode=cv2.BORDER_CONSTANT, borderValue=float("nan"))
-            m = mask & np.isfinite(warped)
+            a = sample(K @ (R + np.outer(move(float(d)), normal) / height) @ Kinv)
+            ok = np.isfinite(a)
             sums = []
-            for part in (m & left, m & ~left):
-                a, b = warped[part], hc[part]
-                sums.append((len(a), float(a.sum()), float(b.sum()), float(a @ b), float(a @ a), float(b @ b)))
+            for part in (slice(0, n_left), slice(n_left, None)):
+                m = ok[part]
+                pa, pb = a[part][m], b[part][m]
+                sums.append((len(pa), pa.sum(), pb.sum(), pa @ pb, pa @ pa, pb @ pb))
             sums.insert(0, tuple(x + y for x, y in zip(*sums)))
             for j, (n, sa, sb, sab, saa, sbb) in enumerate(sums):
                 if n >= 200:

@@ -26,15 +26,18 @@ def _texture(seed: int) -> np.ndarray:
     return tex
 
 
-def _render(tex: np.ndarray, camera: Camera, ego_x: float) -> np.ndarray:
-    """The camera's grey image of the textured road with the ego at world x ``ego_x``."""
+def _render(tex: np.ndarray, camera: Camera, ego_x: float, ss: int = 4) -> np.ndarray:
+    """The camera's grey image of the textured road with the ego at world x ``ego_x``,
+    rendered ``ss`` times finer and shrunk (a lens integrates: no aliasing of the far road).
+    Pixel centres at integer coordinates, as OpenCV's camera model has them."""
     k = camera.intrinsics
-    uu, vv = np.meshgrid(np.arange(k.width) + 0.5, np.arange(k.height) + 0.5)
+    uu, vv = np.meshgrid((np.arange(k.width * ss) + 0.5) / ss - 0.5, (np.arange(k.height * ss) + 0.5) / ss - 0.5)
     g, hit = camera.pixel_to_ground(np.column_stack((uu.ravel(), vv.ravel())))
     mx = ((g[:, 1] + 10) / RES).reshape(uu.shape).astype(np.float32)
     my = ((g[:, 0] + ego_x) / RES).reshape(uu.shape).astype(np.float32)
     mx[~hit.reshape(uu.shape)] = my[~hit.reshape(uu.shape)] = -1
     img = cv2.remap(tex, mx, my, cv2.INTER_LINEAR, borderValue=200)
+    img = cv2.resize(img, (k.width, k.height), interpolation=cv2.INTER_AREA)
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
@@ -55,7 +58,7 @@ def test_road_distance_finds_the_drive(camera: Camera, drive: float) -> None:
     al = road_distance(view.undistort(prev), view.undistort(cur), view, view.mask, np.eye(3), move,
                        road_down(camera), camera.height, 0.0, 4.0)
     assert al is not None and not al.at_edge
-    assert al.distance == pytest.approx(drive, rel=0.03)
+    assert al.distance == pytest.approx(drive, abs=0.03)
     assert al.score > 0.5 and al.sigma < 0.05
 
 
