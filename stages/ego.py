@@ -69,13 +69,13 @@ class EgoConfig(StageConfig):
     accel: float = option(6.0, gt=0)  # m/s²: how fast the speed may change (filter; hard braking is 8)
     yaw_accel: float = option(0.3, gt=0)  # rad/s²: how fast the yaw rate may change (filter)
     max_sigma: float = option(1.0, gt=0)  # m/s: a speed less certain than this is not written ...
-    lost_sigma: float = option(4.0, gt=0)  # m/s: ... and one less certain than this no longer bounds the next search
+    lost_sigma: float = option(4.0, gt=0)  # m/s: ... and one less certain than this is forgotten (the next starts afresh)
     homography: bool = True  # mono: road features' homography first (off: direct alignment alone, to measure it)
     direct: bool = True  # mono: where road features fail, align the road's pixels directly (stages.road_align)
     direct_near: float = option(6.0, 0)  # m: nearer road left out of direct alignment (bonnet, dashboard reflections)
     direct_score: float = option(0.2, -1, 1)  # the least correlation of a direct alignment ...
     direct_contrast: float = option(0.0, 0, 2)  # ... and its least prominence over the search curve
-    max_speed: float = option(45.0, gt=0)  # m/s: the fastest drive searched without a filtered speed
+    max_speed: float = option(45.0, gt=0)  # m/s: the fastest drive direct alignment searches
 
 
 @dataclass
@@ -527,8 +527,8 @@ class Ego(Stage):
     def direct(self, prev: np.ndarray, cur: np.ndarray, camera: Camera, boxes: np.ndarray,
                dt: float) -> tuple[EgoEstimate, np.ndarray] | None:
         """The mono measurement by direct road alignment (:mod:`twin.stages.road_align`):
-        the rotation from the static scene, the distance searched around the filtered speed
-        (from standstill to ``max_speed`` without one)."""
+        the rotation from the static scene, the distance searched from standstill to
+        ``max_speed``."""
         c = self.config
         rot = relative_rotation(prev, cur, camera, boxes, c)
         if rot is None:
@@ -540,11 +540,11 @@ class Ego(Stage):
         def move(d: float) -> np.ndarray:
             return EgoMotion.from_ego(camera, dt, d / dt, yaw_rate).t
 
-        if self.filter is None:
-            lo, hi = 0.0, c.max_speed * dt
-        else:
-            half = max(4.0 * math.sqrt(self.filter.var[0] + (c.accel * dt) ** 2), 5.0) * dt
-            lo, hi = max(self.filter.x[0] * dt - half, 0.0), self.filter.x[0] * dt + half
+        # always the whole range, from standstill to max_speed: only there does the halves'
+        # disagreement show a road that gives no single answer (within a window around the
+        # filtered speed both halves may settle on the same wrong local peak); the filter's
+        # gate judges the reading against the drive so far
+        lo, hi = 0.0, c.max_speed * dt
         view, keep = self._direct_view(camera, boxes)
         normal = road_down(camera) if self.normal is None else self.normal
         al = road_distance(view.undistort(prev), view.undistort(cur), view, keep, R, move, normal, camera.height,

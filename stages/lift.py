@@ -34,9 +34,11 @@ class LiftConfig(StageConfig):
     # detector's person boxes disagree with their height prior (KITTI object: given the
     # vehicles' pitch, labelled people's range error grew 0.050 -> 0.055; pooled among
     # themselves, detected people's 0.107 -> 0.112)
-    # only where no road plane is measured (stills, a drive too slow to tilt it): the ego
-    # stage's plane is smoothed over frames, a pitch pooled from one frame's few vehicles
-    # jitters their positions from frame to frame (synthetic mono motion, seed 3: 0.949 -> 0.881)
+    # only on unrelated stills: in a video the ego stage measures the road plane (smoothed
+    # over frames) or the calibrated one holds still, while a pitch pooled from one frame's
+    # few vehicles jitters their positions from frame to frame, which motion and tracking
+    # read as speed (KITTI tracking motion --boxes gt: 0.918 with it, 0.937 without;
+    # synthetic mono motion seed 3: 0.881 / 0.949)
     frame_pitch: bool = True
     pitch_spread: float = option(0.005, 0)  # rad, pitch scatter from one object's ground to the next's
     refine_size: bool = True  # scale the class prior's height/width from the box at its range
@@ -70,7 +72,7 @@ class Lift(Stage):
         objs = objs[objs.has("box")]
         res = lift_ground(cam, objs.xyxy, size_priors(objs.cls), objs.flag("truncated"), c.horizon_margin,
                           c.refine_size, c.pitch_sigma, height_sigmas(objs.cls),
-                          on_road=np.isin(objs.cls, list(VEHICLES)) if c.frame_pitch and ground is None else None,
+                          on_road=np.isin(objs.cls, list(VEHICLES)) if c.frame_pitch and ctx.frame.still else None,
                           pitch_spread=c.pitch_spread)
         centre, size = [_vec(x) for x in res["center"]], [_vec(x) for x in res["size"]]
         conf = [round(float(x), 3) for x in res["confidence"]]

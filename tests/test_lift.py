@@ -137,3 +137,25 @@ def test_vehicles_share_the_road_pitch_of_the_frame():
     assert alone["center"][0] == pytest.approx(flat["center"][0])  # no other object: the calibrated plane
     person = lift_ground(cam, boxes, sizes, np.zeros(4, bool), on_road=np.array([False, True, True, True]))
     assert person["center"][0] == pytest.approx(flat["center"][0])
+
+
+def test_the_lift_stage_pools_the_pitch_on_stills_only():
+    """On unrelated stills the stage lifts vehicles with the pitch the frame's vehicles agree
+    on; in a video it keeps the plane (measured or calibrated) that holds from frame to frame."""
+    from twin.calib import Calibration
+    from twin.stage import Context, FrameInput
+    from twin.stages.lift import Lift
+
+    truth = Camera.mounted(K, 1.65, pitch=0.0175)
+    cam = Camera.mounted(K, 1.65)
+    size = SIZE_PRIORS["car"]
+    xys = [(12.0, 0.5), (18.0, -3.5), (25.0, 3.0), (32.0, -1.0)]
+    objects = [{"box": dict(zip(("x1", "y1", "x2", "y2"), map(float, box_of(truth, xy, size)))), "cls": "car",
+                "score": 0.9} for xy in xys]
+
+    def nearest_x(still: bool) -> float:
+        frame = FrameInput(0, 0.0, Calibration(cam), still=still)
+        out = Lift().process(Context(frame, None, {"objects": [dict(o) for o in objects]}, {}))
+        return out["objects"][0]["center"][0]
+
+    assert abs(nearest_x(True) - 12.0) < 0.5 * abs(nearest_x(False) - 12.0)

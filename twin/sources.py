@@ -180,6 +180,7 @@ class Source:
             calib=self.per_frame_calib[i] if self.per_frame_calib else self.calib,
             image_path=str(self.left[i]),
             ego=self.ego[i] if self.ego else None,
+            still=self.timing == "unrelated stills",
             load_image=lambda p=self.left[i]: self._sized(read_image(p), p, i),
             load_right=(lambda p=right: self._sized(read_image(p), p, i)) if right else None,
         )

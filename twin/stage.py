@@ -52,6 +52,7 @@ class FrameInput:
     calib: Calibration
     image_path: str | None = None
     ego: dict | None = None  # twin.schema.EgoState fields when the source knows its motion
+    still: bool = False  # one of unrelated pictures (stills), not a frame of a video
     load_image: Callable[[], np.ndarray] | None = field(default=None, repr=False)
     load_right: Callable[[], np.ndarray] | None = field(default=None, repr=False)
     _images: dict = field(default_factory=dict, repr=False)  # decoded images, nothing else

@@ -47,7 +47,7 @@ from typing import Callable
 import numpy as np
 
 from ..errors import InputError
-from ..vocab import ROAD_CLASSES, VEHICLES
+from ..vocab import ROAD_CLASSES
 from .layouts import detect_layout
 
 HELP = ("object depth per box: robust stereo box depth (KITTI 2015) or monocular ground-plane "
@@ -347,8 +347,9 @@ def evaluate_kitti_raw(root: Path, args: argparse.Namespace, boxes_for: BoxSourc
         # the lifting stage's near-face depth: ground plane and class height, fused
         plane = planes.get(img_path.stem)
         cls = [b.cls for b in bxs]
+        # a drive, not stills: no pitch pooled from the frame's vehicles (as the lift stage)
         lifted = lift_ground(plane.camera if plane else camera, arr, size_priors(cls), arr[:, 3] >= h - 2,
-                             height_sigma=height_sigmas(cls), on_road=np.isin(cls, list(VEHICLES)))
+                             height_sigma=height_sigmas(cls))
         z = lifted["near_depth"]
         ok = np.isfinite(z) & (z > 0)
         occ = occluded_bottom(arr)
