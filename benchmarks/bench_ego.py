@@ -1,10 +1,13 @@
 """Ego stage time per frame (ms) on real frames: monocular (the road's homography) and,
 where the source has right images, stereo odometry.
 
-    python benchmarks/bench_ego.py DATA_DIR [--repeats 5] [--pairs 9] [--method mono]
+    python benchmarks/bench_ego.py DATA_DIR [--repeats 5] [--pairs 9] [--first 0] [--method mono]
+                                   [--calib CALIB.yaml] [--fps FPS]
 
 DATA_DIR is a KITTI odometry sequence (e.g. ../shared/data/kitti-odometry/sequences/02,
-1241x376) or any source ``twin run`` opens. Frames are decoded before timing; the stage
+1241x376) or any source ``twin run`` opens (``--calib``/``--fps`` as for ``twin run``;
+e.g. the Tesla front camera from ``--first 20``, where the road's corners fail and the
+direct road alignment measures). Frames are decoded before timing; the stage
 runs over the sequence as in a run (each frame starts from the last one's homography;
 the first pair, which searches for its start, is reported apart as ``start``).
 
@@ -31,12 +34,15 @@ def main() -> None:
     ap.add_argument("data_dir")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--pairs", type=int, default=9)
+    ap.add_argument("--first", type=int, default=0, help="first frame")
     ap.add_argument("--method", default="mono", choices=("mono", "stereo"))
+    ap.add_argument("--calib", type=Path)
+    ap.add_argument("--fps", type=float)
     args = ap.parse_args()
 
-    src = open_source(Path(args.data_dir))
-    n = min(len(src), args.pairs + 1)
-    frames = [src.frame(i) for i in range(n)]
+    src = open_source(Path(args.data_dir), calib_file=args.calib, fps=args.fps)
+    n = min(len(src) - args.first, args.pairs + 1)
+    frames = [src.frame(args.first + i) for i in range(n)]
     for f in frames:
         f.image, f.right  # decoded before timing  # noqa: B018
     start: list[float] = []
