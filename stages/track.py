@@ -5,7 +5,8 @@ rest then get a chance at the tracks left over; each match is an optimal assignm
 (scipy's Hungarian solver) on 2D overlap and ground distance. Each track filters its
 ground position ``(x, y)`` and velocity in the ego frame. When the frame knows the ego's
 motion (speed, yaw rate) tracks are carried into the new ego frame first, so velocities
-are world velocities (expressed in ego axes); otherwise they are relative to the ego.
+are world velocities (expressed in ego axes); otherwise they are relative to the ego, and
+where the ego's motion becomes known or unknown the tracks' velocities change frame with it.
 
 Convention: ego frame (x forward, y left, m), m/s, frame timestamps in s.
 """
@@ -127,6 +128,7 @@ class Tracker:
         self.tracks: list[TrackState] = []
         self.next_id = 1
         self.last_time: float | None = None
+        self.ego_speed: float | None = None  # the ego speed of the last frame; None: velocities are relative
 
     def step(self, objects: list[dict], timestamp: float, ego: dict | None, origin: np.ndarray) -> list[dict]:
         """Tracked copies of the objects that have a box and a 3D centre, with
@@ -137,7 +139,16 @@ class Tracker:
         dt = 0.1 if self.last_time is None else max(timestamp - self.last_time, 1e-3)
         self.last_time = timestamp
         ego = ego or {}
-        R, shift = ego_transform(dt, ego.get("speed"), ego.get("yaw_rate"))
+        speed = ego.get("speed") if ego.get("yaw_rate") is not None else None
+        if (speed is None) != (self.ego_speed is None):
+            # the frame of reference changes (the ego's motion became known, or unknown):
+            # world velocity = relative velocity + the ego's (speed, 0) in its own axes; so a
+            # track keeps its velocity through a gap in the ego motion instead of mixing both
+            dv = speed if speed is not None else -self.ego_speed
+            for t in self.tracks:
+                t.x[2] += dv
+        self.ego_speed = speed
+        R, shift = ego_transform(dt, speed, ego.get("yaw_rate"))
         for t in self.tracks:
             predict(t, dt, R, shift, cfg.accel_sigma)
 
@@ -207,13 +218,14 @@ class Tracker:
         return out
 
     def state(self) -> dict:
-        return {"tracks": self.tracks, "next_id": self.next_id, "last_time": self.last_time}
+        return {"tracks": self.tracks, "next_id": self.next_id, "last_time": self.last_time, "ego_speed": self.ego_speed}
 
     def load(self, s: dict | None) -> None:
         s = s or {}
         self.tracks = list(s.get("tracks", []))
         self.next_id = s.get("next_id", 1)
         self.last_time = s.get("last_time")
+        self.ego_speed = s.get("ego_speed")
 
 
 def track_label(o: dict) -> str:

@@ -101,3 +101,25 @@ def test_box_iou():
     a = np.array([[0, 0, 10, 10.0]])
     b = np.array([[0, 0, 10, 10.0], [5, 0, 15, 10], [20, 20, 30, 30]])
     np.testing.assert_allclose(box_iou(a, b)[0], [1.0, 1 / 3, 0.0])
+
+
+def test_velocities_survive_a_gap_in_the_ego_motion():
+    """A car driving with the ego at 20 m/s and a parked car; the ego's motion is unknown
+    for frames 10-19. Through the gap velocities are relative to the ego; once it is known
+    again the lead is back at its world speed at once (not read as slowing, which made a
+    false collision warning), and the parked car at rest."""
+    actors = {"lead": (np.array([25.0, 0.0]), np.array([20.0, 0.0])), "parked": (np.array([60.0, 4.0]), np.zeros(2))}
+    tracker, rng = Tracker(TrackConfig()), np.random.default_rng(1)
+    seen = []
+    for i in range(24):
+        t = i * 0.1
+        objs = scene(t, 20.0, actors, rng)
+        keys = [o.pop("_key") for o in objs]
+        ego = None if 10 <= i < 20 else {"speed": 20.0, "yaw_rate": 0.0}
+        seen.append(dict(zip(keys, tracker.step(objs, t, ego, CAM.t[:2]))))
+    assert seen[15]["lead"]["velocity"][0] == pytest.approx(0.0, abs=0.5)  # in the gap: relative
+    assert seen[15]["parked"]["velocity"][0] == pytest.approx(-20.0, abs=0.5)
+    for i in (20, 21, 23):
+        assert seen[i]["lead"]["velocity"][0] == pytest.approx(20.0, abs=0.5)
+        assert seen[i]["parked"]["speed"] == pytest.approx(0.0, abs=0.5)
+    assert seen[23]["lead"]["track_id"] == seen[0]["lead"]["track_id"]
