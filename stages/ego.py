@@ -481,7 +481,7 @@ class SpeedFilter:
 
 
 class Ego(Stage):
-    """Metric ego speed and yaw rate: stereo visual odometry, or the road plane's homography with the camera height."""
+    """Metric ego speed and yaw rate: stereo odometry, or the road plane's homography (direct road alignment where it fails)."""
 
     name = "ego"
     Config = EgoConfig
