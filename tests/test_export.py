@@ -243,7 +243,7 @@ def test_bad_input_is_one_line(run, tmp_path, capsys):
                     "is not a folder")
     if Path("/proc/self").is_dir():  # unwritable even for root
         _one_line_error(["export", str(run), "--format", "kitti", "--out", "/proc/o.txt"], capsys,
-                        "cannot write /proc/o.txt")
+                        "cannot write the export /proc/o.txt")
     # a broken frame: one line naming it, and the file already there is left as it was
     (run / "frames" / "000002.json").write_text('{"index": 2}')
     for fmt in FORMATS:

@@ -13,6 +13,8 @@ from typing import Any, Iterator
 import cv2
 import numpy as np
 
+from .errors import InputError
+
 
 def _umask() -> int:
     mask = os.umask(0)
@@ -56,6 +58,27 @@ def native_stderr() -> Iterator[list[str]]:
             os.close(saved)
             tmp.seek(0)
             said.append(tmp.read().decode(errors="replace"))
+
+
+def temp_beside(path: Path, what: str, suffix: str = ".tmp") -> Path:
+    """A fresh empty file beside ``path`` (its folder made if missing), readable as open()
+    would make it, for writing ``path`` whole and renaming it into place; a place that
+    cannot be written is one InputError naming ``what``."""
+    if path.is_dir():
+        raise InputError(f"cannot write {what} {path}: it is a folder")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
+    except (FileExistsError, NotADirectoryError):
+        above = next((a for a in path.parents if a.exists()), path.parent)
+        raise InputError(f"cannot write {what} {path}: {above} is not a folder") from None
+    except OSError as e:
+        raise InputError(f"cannot write {what} {path}: {e.strerror or e}") from None
+    try:
+        os.fchmod(fd, FILE_MODE)  # mkstemp's files are 0600
+    finally:
+        os.close(fd)
+    return Path(name)
 
 
 def atomic_write_text(path: str | Path, text: str) -> None:

@@ -57,6 +57,7 @@ import numpy as np
 
 from twin import palette
 from twin.errors import InputError
+from twin.io import temp_beside
 from twin.units import DEFAULT_UNITS, check_units, to_units
 from twin.vocab import WARNING_EVENTS
 
@@ -518,12 +519,6 @@ def debug_names(run: RunFolder, sample: int = 5) -> list[str]:
     return names
 
 
-def _file_mode() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return 0o666 & ~mask
-
-
 def record_run(run_dir: str | Path, out_rrd: str | Path, *, frames_dir: str | None = None,
                image_format: str = "jpeg", limit: int | None = None, play_state: str | None = None,
                panels: str = "collapsed", recording_id: str | None = None,
@@ -535,24 +530,10 @@ def record_run(run_dir: str | Path, out_rrd: str | Path, *, frames_dir: str | No
     rr = _rr()
     run = RunFolder(run_dir, frames_dir)
     out = Path(out_rrd)
-    if out.is_dir():
-        raise InputError(f"cannot write the recording {out}: it is a folder")
-    try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        fd, name = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp")
-    except (FileExistsError, NotADirectoryError):
-        above = next((a for a in out.parents if a.exists()), out.parent)
-        raise InputError(f"cannot write the recording {out}: {above} is not a folder") from None
-    except OSError as e:
-        raise InputError(f"cannot write the recording {out}: {e.strerror or e}") from None
-    tmp = Path(name)
+    tmp = temp_beside(out, "the recording")
     done = False
     t0 = time.perf_counter()
     try:
-        try:
-            os.fchmod(fd, _file_mode())  # what open() would give; mkstemp's files are 0600
-        finally:
-            os.close(fd)
         rec = rr.RecordingStream(APP_ID, recording_id=recording_id or f"twin-{run.name}", send_properties=False)
         rec.save(tmp, default_blueprint=blueprint(debug_names(run), play_state=play_state, panels=panels,
                                                   fps=run.frame_rate()))

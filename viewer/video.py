@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,7 +34,7 @@ from tqdm import tqdm
 from twin import palette
 from twin.errors import InputError
 from twin.geometry import R_EGO_CAM_LEVEL, BevGrid, Camera, Intrinsics, mounting_rotation, transform
-from twin.io import FILE_MODE
+from twin.io import temp_beside
 from twin.schema import Frame, Object
 from twin.units import DEFAULT_UNITS, check_units, speed_text
 from twin.vocab import WARNING_EVENTS, size_prior
@@ -371,25 +370,6 @@ class RenderStats:
         return 1000.0 * self.seconds / max(1, self.frames)
 
 
-def _temp_beside(out: Path) -> Path:
-    """A fresh empty file in ``out``'s folder (made if missing) that the encoder can
-    write and a rename can put in place; an unwritable place is an InputError."""
-    try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        # the writer picks the container from the name's suffix: keep .mp4 last
-        fd, name = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".tmp.mp4")
-    except (FileExistsError, NotADirectoryError):
-        above = next((a for a in out.parents if a.exists()), out.parent)
-        raise InputError(f"cannot write the video {out}: {above} is not a folder") from None
-    except OSError as e:
-        raise InputError(f"cannot write the video {out}: {e.strerror or e}") from None
-    try:
-        os.fchmod(fd, FILE_MODE)  # what open() would give; mkstemp's files are 0600
-    finally:
-        os.close(fd)
-    return Path(name)
-
-
 def render_run(run_dir: str | Path, out: str | Path, *, fps: float | None = None, width: int | None = None,
                units: str = DEFAULT_UNITS, frames_dir: str | None = None, progress: bool = True) -> RenderStats:
     """Write the run folder ``run_dir`` as the MP4 video ``out``: ``fps`` frames per
@@ -411,7 +391,7 @@ def render_run(run_dir: str | Path, out: str | Path, *, fps: float | None = None
     layout = Layout.fit(k.width, k.height, width)
     rate = fps if fps is not None else run_fps(run)
     renderer = FrameRenderer(run, layout, units)
-    tmp = _temp_beside(out)
+    tmp = temp_beside(out, "the video", ".tmp.mp4")  # the writer picks the container from the suffix
     done = False
     t0 = time.perf_counter()
     try:

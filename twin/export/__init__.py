@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import importlib
 import os
-import tempfile
 from contextlib import contextmanager
 from pathlib import Path
 from typing import BinaryIO, Callable, Iterator
@@ -22,7 +21,7 @@ from typing import BinaryIO, Callable, Iterator
 from tqdm import tqdm
 
 from twin.errors import InputError
-from twin.io import FILE_MODE
+from twin.io import temp_beside
 from twin.schema import Frame, load_frame
 
 #: format name (= the module of twin.export holding its ``write``) -> one line of help
@@ -64,20 +63,9 @@ def output(path: Path) -> Iterator[BinaryIO]:
     """A binary file that becomes ``path`` when the block ends without an error (a temporary
     file beside it, then a rename: readers never see a half-written export). It is made
     before any work, so an unwritable ``path`` fails at once."""
-    if path.is_dir():
-        raise InputError(f"cannot write {path}: it is a folder (give a file path)")
+    tmp = temp_beside(path, "the export")
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    except (FileExistsError, NotADirectoryError):
-        above = next((a for a in path.parents if a.exists()), path.parent)
-        raise InputError(f"cannot write {path}: {above} is not a folder") from None
-    except OSError as e:
-        raise InputError(f"cannot write {path}: {e.strerror or e}") from None
-    tmp = Path(name)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            os.fchmod(f.fileno(), FILE_MODE)  # what open() would give: mkstemp's files are 0600
+        with open(tmp, "wb") as f:
             yield f
         try:
             os.replace(tmp, path)
