@@ -41,6 +41,17 @@ def _render(tex: np.ndarray, camera: Camera, ego_x: float, ss: int = 4) -> np.nd
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
+def _align(camera: Camera, prev: np.ndarray, cur: np.ndarray):
+    """Direct road alignment of two frames driven straight ahead, searched over 0-4 m."""
+    view = RoadView.of(camera, 6.0, 30.0, 4.0)
+
+    def move(d: float) -> np.ndarray:
+        return EgoMotion.from_ego(camera, DT, d / DT, 0.0).t
+
+    return road_distance(view.undistort(prev), view.undistort(cur), view, view.mask, np.eye(3), move,
+                         road_down(camera), camera.height, 0.0, 4.0)
+
+
 @pytest.fixture(scope="module")
 def camera() -> Camera:
     return Camera.mounted(Intrinsics(700.0, 700.0, 320.0, 240.0, 640, 480), height=1.5, pitch=0.03)
@@ -50,13 +61,7 @@ def camera() -> Camera:
 def test_road_distance_finds_the_drive(camera: Camera, drive: float) -> None:
     tex = _texture(3)
     prev, cur = _render(tex, camera, 0.0), _render(tex, camera, drive)
-    view = RoadView.of(camera, 6.0, 30.0, 4.0)
-
-    def move(d: float) -> np.ndarray:
-        return EgoMotion.from_ego(camera, DT, d / DT, 0.0).t
-
-    al = road_distance(view.undistort(prev), view.undistort(cur), view, view.mask, np.eye(3), move,
-                       road_down(camera), camera.height, 0.0, 4.0)
+    al = _align(camera, prev, cur)
     assert al is not None and not al.at_edge
     assert al.distance == pytest.approx(drive, abs=0.03)
     assert al.score > 0.5 and al.sigma < 0.05
@@ -70,13 +75,7 @@ def test_what_moves_with_the_camera_does_not_pull_to_standstill(camera: Camera) 
     glare = np.zeros_like(prev, np.int16)
     glare[380:480:12] = 90  # bright fixed stripes over the near road
     prev, cur = (np.clip(x + glare, 0, 255).astype(np.uint8) for x in (prev, cur))
-    view = RoadView.of(camera, 6.0, 30.0, 4.0)
-
-    def move(d: float) -> np.ndarray:
-        return EgoMotion.from_ego(camera, DT, d / DT, 0.0).t
-
-    al = road_distance(view.undistort(prev), view.undistort(cur), view, view.mask, np.eye(3), move,
-                       road_down(camera), camera.height, 0.0, 4.0)
+    al = _align(camera, prev, cur)
     assert al is not None
     assert al.distance == pytest.approx(1.8, abs=0.05)
 
@@ -108,12 +107,6 @@ def test_halves_that_disagree_make_the_alignment_uncertain(camera: Camera) -> No
     prev = _render(tex, camera, 0.0)
     cur = _render(tex, camera, 2.0)
     cur[:, :320] = _render(tex, camera, 0.5)[:, :320]
-    view = RoadView.of(camera, 6.0, 30.0, 4.0)
-
-    def move(d: float) -> np.ndarray:
-        return EgoMotion.from_ego(camera, DT, d / DT, 0.0).t
-
-    al = road_distance(view.undistort(prev), view.undistort(cur), view, view.mask, np.eye(3), move,
-                       road_down(camera), camera.height, 0.0, 4.0)
+    al = _align(camera, prev, cur)
     assert al is not None
     assert al.sigma == pytest.approx(0.75, abs=0.1)
