@@ -137,7 +137,7 @@ class Runner:
         self._last: FrameInput | None = None
         self.continuity = Continuity(source)  # which frames follow the one before (cuts)
         self._lock: RunLock | None = None
-        self._stage_ms = 0.0
+        self._stage_ms = self._debug_ms = 0.0  # time in stages and in debug drawing, this frame
 
     # -- configuration -------------------------------------------------------------------
     def config(self) -> dict:
@@ -323,7 +323,7 @@ class Runner:
             t0 = time.perf_counter()
             frag["debug"] = self._guarded(stage, f, lambda: self._write_debug(stage, f.index, pending))
             ms = (time.perf_counter() - t0) * 1e3
-            self.timings.add("debug", ms)
+            self._debug_ms += ms
             self._stage_ms += ms  # not the runner's overhead either
         if frag_files:
             frag["files"] = frag_files
@@ -456,12 +456,14 @@ class Runner:
         bar = tqdm(total=n, unit="frame", disable=None if progress else True, desc=self.out.name, dynamic_ncols=True)
         try:
             for i in range(n):
-                self._stage_ms = 0.0
+                self._stage_ms = self._debug_ms = 0.0
                 t_frame = time.perf_counter()
                 if self._process(i):
                     computed += 1
                     # runner overhead: the frame's wall time less the time inside stages
                     self.timings.add("runner", (time.perf_counter() - t_frame) * 1e3 - self._stage_ms)
+                    if self.debug:
+                        self.timings.add("debug", self._debug_ms)  # all stages' drawing of the frame
                 else:
                     reused += 1
                 bar.update(1)
