@@ -13,8 +13,8 @@
   metres and the road's normal (the ``ground`` product). Where the road has too little
   texture for corners (smooth asphalt a few metres a frame), **direct road alignment**
   (:mod:`twin.stages.road_align`) takes over: the rotation from an essential matrix on the
-  whole static scene, the distance searched by correlating the road's pixels, within the
-  filtered speed's reach. A Kalman filter smooths both and coasts through misses.
+  whole static scene, the distance searched from standstill to ``max_speed`` by
+  correlating the road's pixels. A Kalman filter smooths both and coasts through misses.
 
 The camera motion becomes the ego's: ``speed`` is the signed distance travelled per
 second (forward positive), ``yaw_rate`` the turn about ego z per second (left positive).
@@ -280,11 +280,19 @@ def match_road(prev: np.ndarray, cur: np.ndarray, pts: np.ndarray, prior: np.nda
     warped = cv2.warpPerspective(prev, prior @ shift, (w, v1 - v0), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
     p0 = (pts - [0.0, v0]).reshape(-1, 1, 2).astype(np.float32)
     lk = dict(winSize=(15, 15), maxLevel=levels, criteria=ROAD_LK_CRITERIA)
-    crop = cur[v0:v1]
-    p1, st, _ = cv2.calcOpticalFlowPyrLK(crop, warped, p0, None, **lk)
-    back, st2, _ = cv2.calcOpticalFlowPyrLK(warped, crop, p1, None, **lk)  # forward-backward check
-    ok = (st.ravel() == 1) & (st2.ravel() == 1) & (np.linalg.norm((back - p0).reshape(-1, 2), axis=1) < 0.5)
-    return _apply(prior @ shift, p1.reshape(-1, 2).astype(np.float64)), ok
+    p1, ok = tracked_both_ways(cur[v0:v1], warped, p0, lk, 0.5)
+    return _apply(prior @ shift, p1), ok
+
+
+def tracked_both_ways(a: np.ndarray, b: np.ndarray, p0: np.ndarray, lk: dict,
+                      max_error: float) -> tuple[np.ndarray, np.ndarray]:
+    """Lucas-Kanade (options ``lk``) of points ``p0 (N, 1, 2)`` float32 of ``a`` into ``b``:
+    the points ``(N, 2)`` and which of them are found, and found back from ``b`` within
+    ``max_error`` px of where they started (the forward-backward check)."""
+    p1, st, _ = cv2.calcOpticalFlowPyrLK(a, b, p0, None, **lk)
+    back, st2, _ = cv2.calcOpticalFlowPyrLK(b, a, p1, None, **lk)
+    ok = (st.ravel() == 1) & (st2.ravel() == 1) & (np.linalg.norm((back - p0).reshape(-1, 2), axis=1) < max_error)
+    return p1.reshape(-1, 2).astype(np.float64), ok
 
 
 def _conditioner(p: np.ndarray) -> np.ndarray:
@@ -360,11 +368,8 @@ def relative_rotation(prev: np.ndarray, cur: np.ndarray, camera: Camera, boxes: 
     if len(pts) < cfg.min_inliers:
         return None
     lk = dict(winSize=(21, 21), maxLevel=4, criteria=LK_CRITERIA)
-    p0 = pts.reshape(-1, 1, 2).astype(np.float32)
-    p1, st, _ = cv2.calcOpticalFlowPyrLK(a_s, b_s, p0, None, **lk)
-    back, st2, _ = cv2.calcOpticalFlowPyrLK(b_s, a_s, p1, None, **lk)  # forward-backward check
-    ok = (st.ravel() == 1) & (st2.ravel() == 1) & (np.linalg.norm((back - p0).reshape(-1, 2), axis=1) < 1.0)
-    a, b = pts[ok] / scale, p1.reshape(-1, 2)[ok].astype(np.float64) / scale
+    p1, ok = tracked_both_ways(a_s, b_s, pts.reshape(-1, 1, 2).astype(np.float32), lk, 1.0)
+    a, b = pts[ok] / scale, p1[ok] / scale
     moved = np.linalg.norm(a - b, axis=1) > cfg.static_px
     if moved.sum() < cfg.min_inliers:
         return None
@@ -652,9 +657,9 @@ class Ego(Stage):
                 self.filter.update(z, var)
             source = est.source
         if self.filter.var[0] > c.max_sigma ** 2:
-            if self.filter.var[0] > (c.lost_sigma) ** 2:
+            if self.filter.var[0] > c.lost_sigma ** 2:
                 self.filter = None  # lost: the next measurement starts afresh
-            return out  # coasted too long to write: say nothing rather than guess (it still bounds the search)
+            return out  # coasted too long to write: say nothing rather than guess (it still gates and starts the next)
         (speed, yaw_rate), sigma = self.filter.x, np.sqrt(self.filter.var)
         if -2 * sigma[0] < speed < 0:
             speed = 0.0  # a car does not roll back within the noise

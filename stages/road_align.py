@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from twin.geometry import Camera
+from twin.geometry import Camera, Intrinsics
 
 
 @dataclass(frozen=True)
@@ -52,13 +52,12 @@ class RoadView:
         maps = None
         if k.distorted:
             maps = cv2.initUndistortRectifyMap(Kd, np.asarray(k.dist), None, Kd, (w, h), cv2.CV_32FC1)
+        # the view as a camera of its own: undistorted, at this scale, mounted alike
+        view = Camera(Intrinsics(Kd[0, 0], Kd[1, 1], Kd[0, 2], Kd[1, 2], w, h), camera.T_ego_cam)
         uu, vv = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
-        rays = np.column_stack(((uu.ravel() - Kd[0, 2]) / Kd[0, 0], (vv.ravel() - Kd[1, 2]) / Kd[1, 1], np.ones(uu.size)))
-        down = camera.R.T @ np.array([0.0, 0.0, -1.0])
-        dz = rays @ down
-        with np.errstate(divide="ignore", invalid="ignore"):
-            g = rays * (camera.height / dz)[:, None] @ camera.R.T + camera.t
-            mask = (dz > 0) & (g[:, 0] > near) & (g[:, 0] < far) & (np.abs(g[:, 1]) < half_width)
+        g, hit = view.pixel_to_ground(np.column_stack((uu.ravel(), vv.ravel())))
+        with np.errstate(invalid="ignore"):
+            mask = hit & (g[:, 0] > near) & (g[:, 0] < far) & (np.abs(g[:, 1]) < half_width)
         if maps is not None:  # undistorted pixels that come from inside the distorted image
             mx, my = maps[0].ravel(), maps[1].ravel()
             mask &= (mx >= 0) & (mx <= w - 1) & (my >= 0) & (my <= h - 1)
@@ -178,8 +177,8 @@ def _peak(xs: np.ndarray, ys: np.ndarray) -> float:
 class Alignment:
     """A direct road alignment: ``distance`` driven (m), its uncertainty ``sigma`` (m, half
     the left and right halves' disagreement), the best ``score`` (NCC), its ``contrast``
-    over the median score of the search (a flat curve says nothing) and whether the best
-    lay at the search's far end (``at_edge``: the drive may be longer)."""
+    (prominence over the search curve's running median: a flat curve says nothing) and
+    whether the best lay at the search's far end (``at_edge``: the drive may be longer)."""
 
     distance: float
     sigma: float

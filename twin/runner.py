@@ -268,7 +268,7 @@ class Runner:
                     self._process(j, advance={stage.name}, write=False)
         self._state_at[stage.name] = i - 1
 
-    def _debug_sink(self, stage: Stage, pending: list[tuple[str, Any]]):
+    def _debug_sink(self, pending: list[tuple[str, Any]]):
         """Debug images are only noted while the stage runs: they are drawn and written after
         it, timed in their own row, so drawing never counts in the stage's ms."""
         def sink(name: str, image) -> None:
@@ -304,7 +304,7 @@ class Runner:
         frag_files: dict[str, str] = {}
         ctx = Context(f, prev, scene, products, stage=stage.name, providers=self._product_owner)
         if sinks:
-            ctx.debug = self._debug_sink(stage, pending)
+            ctx.debug = self._debug_sink(pending)
             ctx.save = self._file_sink(stage, f.index, frag_files)
         if stage.needs_image and f.load_image is not None:
             f.image  # noqa: B018 - decode outside the stage's timing (it is I/O)
