@@ -20,6 +20,14 @@ ratio falls below it and creeps up only slowly while on); ON when the ratio exce
 baseline by ``on_delta`` (and by ``on_factor`` × the baseline), OFF again only below
 ``off_delta``: hysteresis.
 
+**High-mounted stop lamp** (:func:`third_lamp`): a car's third brake lamp, centred at
+the top of its rear window, is lit only while it brakes, so where it shows lit in two of
+the last three frames the brake is on whatever the ratio says. It is a wide strip of
+bright light, red to orange (saturated lamps lose their hue: a lit core reads about R 255,
+G 200, B 100), well above the brightness of what surrounds it. This catches what the
+ratio misses on real footage: lamps lit from the first frame a track is seen, so the
+baseline learns "lit" as "off", and overexposed lamps that fail the red-not-amber test.
+
 Debug image: ``brake`` (each vehicle's lamp regions and lit-red mask, ratio against baseline).
 """
 
@@ -57,6 +65,8 @@ class BrakeConfig(StageConfig):
     min_height: float = option(12.0, 0)  # px: smaller boxes are "unknown"
     min_visible: float = option(0.5, 0, 1)  # share of the lamp regions not hidden by nearer objects to measure
     max_age: int = option(10, 0)  # frames a track's lamp memory is kept without the track
+    third_lamp: bool = True  # cars: a lit high-mounted stop lamp means braking (third_lamp)
+    third_min_px: float = option(60.0, 0)  # box width from which that lamp is looked for (it is 1/6 of it)
 
 
 def brake_pixels(ycc: np.ndarray, y_thresh: float, cr_min: float, red_hue: float = 1.5) -> np.ndarray:
@@ -127,6 +137,35 @@ def brake_ratio(image: np.ndarray, box: dict, cfg: BrakeConfig | None = None, wa
     return lit / total, ({"rects": rects, "masks": masks, "y_thresh": thr} if want_mask else {})
 
 
+def third_lamp(image: np.ndarray, box: dict, min_px: float = 60.0, brighter: float = 1.5, y_min: float = 90.0,
+               cr_min: float = 20.0, aspect: float = 3.0, width: tuple[float, float] = (0.1, 0.3),
+               centred: float = 0.12, occluders: list | None = None) -> bool | None:
+    """Whether a car box shows a lit high-mounted stop lamp: in the middle two fifths of
+    its top third, a blob of pixels at least ``brighter`` times that region's median
+    luminance (and ``y_min``) with Cr ``cr_min`` above neutral (red or orange), ``width``
+    (share of the box) wide, ``aspect`` times wider than high, its centre within
+    ``centred`` of the box's; pixels of ``occluders`` (nearer objects' boxes) do not count.
+    None for boxes narrower than ``min_px``."""
+    x1, y1, x2, y2 = box["x1"], box["y1"], box["x2"], box["y2"]
+    w, h = x2 - x1, y2 - y1
+    if w < min_px:
+        return None
+    H, W = image.shape[:2]
+    a, b = int(max(x1 + 0.3 * w, 0)), int(max(y1, 0))
+    c, d = int(min(x1 + 0.7 * w, W)), int(min(y1 + 0.35 * h, H))
+    if c - a < 8 or d - b < 4:
+        return None
+    ycc = ycrcb(image, (a, b, c, d))
+    Y, Cr = ycc[..., 0], ycc[..., 1] - 128.0
+    lit = (Y > max(y_min, brighter * _median(Y.ravel()))) & (Cr > cr_min)
+    seen = visible_mask((a, b, c, d), occluders or [])
+    lit = (lit if seen is None else lit & seen).astype(np.uint8)
+    n, _, stats, _ = cv2.connectedComponentsWithStats(lit, connectivity=8)
+    bw, bh = stats[1:, 2], stats[1:, 3]
+    cx = (a + stats[1:, 0] + bw / 2 - x1) / w
+    return bool(((bw >= width[0] * w) & (bw <= width[1] * w) & (bw >= aspect * bh) & (np.abs(cx - 0.5) < centred)).any())
+
+
 @dataclass
 class BrakeFilter:
     """Per-track brake state: recent ratios, rolling baseline, hysteresis."""
@@ -137,11 +176,14 @@ class BrakeFilter:
     blinking: bool = False
     lamps: "LampHistory" = None  # left/right lamp energy, to tell blinking lamps
     last_frame: int = 0
+    thirds: list = field(default_factory=list)  # the high-mounted lamp lit, last three frames
 
     def update(self, t: float, ratio: float, cfg: BrakeConfig,
-               energies: tuple | None = None) -> tuple[bool, float, float]:
-        """Push a frame's ratio (and the left/right lamp energies); returns (on, steady
-        ratio, baseline)."""
+               energies: tuple | None = None, third: bool | None = None) -> tuple[bool, float, float]:
+        """Push a frame's ratio (the left/right lamp energies, and whether the high-mounted
+        lamp is lit, None where not looked at); returns (on, steady ratio, baseline)."""
+        self.thirds = (self.thirds + [bool(third)])[-3:]
+        third_on = sum(self.thirds) >= 2
         span = max(cfg.steady_window, cfg.blink_steady)
         self.recent = [(u, r) for u, r in self.recent if u > t - span - 1e-6] + [(t, ratio)]
         # lamps blinking (hazard, turn signals: red ones, or amber glow over red paint) are
@@ -156,13 +198,14 @@ class BrakeFilter:
                                                                    np.array(h.right), icfg)[0] != "none")
         window = max(cfg.steady_window, cfg.blink_steady if self.blinking else 0.0)
         steady = min(r for u, r in self.recent if u > t - window - 1e-6)
-        if self.baseline is None:  # first sight: lamps off, unless the ratio already looks lit
-            self.baseline = steady if steady < cfg.lit_ratio else cfg.baseline_prior
+        if self.baseline is None:  # first sight: lamps off, unless they already look lit
+            self.baseline = steady if steady < cfg.lit_ratio and not third else cfg.baseline_prior
         b = self.baseline
         if self.on:
             self.on = steady - b > cfg.off_delta
         else:
             self.on = steady - b > cfg.on_delta and steady > cfg.on_factor * b
+        self.on |= third_on  # while on, the baseline only creeps: it does not learn lit lamps as off
         if steady < b:
             b = 0.5 * (b + steady)
         else:
@@ -207,7 +250,9 @@ class Brake(Stage):
                 continue
             occ = occluders_of(o, objects)
             energies = tuple(lamp_energy(image, info["rects"][k], occ) for k in ("left", "right"))
-            on, steady, base = f.update(ctx.frame.timestamp, ratio, c, energies)
+            third = third_lamp(image, o["box"], c.third_min_px, occluders=occ) if c.third_lamp and o["cls"] == "car" \
+                else None
+            on, steady, base = f.update(ctx.frame.timestamp, ratio, c, energies, third)
             o["brake"] = "on" if on else "off"
             shown.append((o, info, steady, base))
         self.filters = {k: f for k, f in self.filters.items() if self.frame_no - f.last_frame <= c.max_age}

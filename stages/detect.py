@@ -16,12 +16,14 @@ import cv2
 import numpy as np
 
 from twin.errors import InputError
+from twin.flowfield import grey
 from twin.geometry import Camera
 from twin.kitti import KITTI_TO_TWIN, read_object_labels, read_tracking_labels
 from twin.objects import Objects, box_containment, box_dict, box_iou
 from twin.stage import Context, Stage, StageConfig, option
 from twin.vocab import COCO_TO_TWIN, PART_PRONE, ROAD_CLASSES, VEHICLES
 
+from .box_carry import carry
 from .draw import draw_boxes
 
 
@@ -39,6 +41,7 @@ class DetectConfig(StageConfig):
     full_frame: bool = False  # nanodet: one more squashed pass over the whole frame (large near objects)
     min_height: float = option(8.0, 0)  # px; smaller boxes are noise at any range that matters
     drop_parts: bool = True  # drop people / bikes inside a vehicle's box and vehicles' part boxes (drop_vehicle_*)
+    union_height: float = option(1.25, 0)  # ... and vehicle boxes this much taller than a better one they hold (0: keep)
     confirm_people: bool = True  # nanodet: a second network (CenterNet) re-checks unsure people (confirm_people)
     confirm_below: float = option(0.6, 0, 1)  # ... those scored under this
     # detectors: a road object whose height, standing where its box meets the road, is
@@ -51,6 +54,12 @@ class DetectConfig(StageConfig):
     geometry_score: float = option(0.25, 0, 1)
     geometry_fit: float = option(1.3, 1)
     geometry_min_px: float = option(40.0, 0)
+    # video: a road object found in carry_after frames in a row and missed now is carried
+    # by its corners' tracks (stages.box_carry) for up to carry frames, its score times
+    # carry_decay a frame (0 = never carried)
+    carry: int = option(3, 0)
+    carry_after: int = option(2, 1)
+    carry_decay: float = option(0.9, 0, 1)
 
 
 def road_agrees(det: Objects, camera, fit: float, min_px: float) -> np.ndarray:
@@ -119,12 +128,14 @@ def drop_vehicle_parts(det: Objects, share: float = 0.85, slack: float = 0.05) -
     return det[keep]
 
 
-def drop_vehicle_doubles(det: Objects, share: float = 0.8, foot: float = 0.2) -> Objects:
+def drop_vehicle_doubles(det: Objects, share: float = 0.8, foot: float = 0.2, union: float = 0.0) -> Objects:
     """Without the vehicle boxes that are a part or a double of a better one: lying at
     least ``share`` inside a higher-scoring vehicle box with the bottom edge within
     ``foot`` of that box's height of its bottom (standing where it stands). A car seen
     behind a nearer one may lie inside the nearer one's box too, but it stands farther
-    away: its bottom edge is higher in the image."""
+    away: its bottom edge is higher in the image. With ``union`` > 0, also the boxes that
+    hold a higher-scoring vehicle box standing where they stand and are at least ``union``
+    times its height: one box over a car and what shows above its roof."""
     veh = np.flatnonzero(det.of_class(VEHICLES))
     if len(veh) < 2:
         return det
@@ -132,6 +143,9 @@ def drop_vehicle_doubles(det: Objects, share: float = 0.8, foot: float = 0.2) ->
     h = b[:, 3] - b[:, 1]
     same_foot = np.abs(b[:, None, 3] - b[None, :, 3]) <= foot * h[None, :]
     double = (box_containment(b, b) >= share) & same_foot & (sc[None, :] > sc[:, None])
+    if union > 0:
+        holds = (box_containment(b, b).T >= share) & same_foot.T & (sc[None, :] > sc[:, None])
+        double |= holds & (h[:, None] >= union * h[None, :])
     keep = np.ones(len(det), bool)
     keep[veh[double.any(axis=1)]] = False
     return det[keep]
@@ -180,11 +194,13 @@ def confirm_people(det: Objects, image: np.ndarray, second, below: float = 0.6, 
 
 def to_scene(det: Objects, width: int, height: int, margin: float = 2.0) -> dict:
     """Scene fragment of detections: the rows of ``objects`` (boxes touching the image
-    border are ``truncated``) and ``traffic_lights``, each keyed by its index. Stop signs
+    border are ``truncated``; ``carried`` from the field of that name, where set) and
+    ``traffic_lights``, each keyed by its index. Stop signs
     are not scene rows here: the signs stage reads them (product ``coco_signs``) beside
     its own proposals and owns ``signs``."""
     objects, lights = [], []
-    for (x1, y1, x2, y2), s, c in zip(det.xyxy.tolist(), det.score.tolist(), det.cls.tolist()):
+    carried = det.column("carried", 0)
+    for (x1, y1, x2, y2), s, c, n in zip(det.xyxy.tolist(), det.score.tolist(), det.cls.tolist(), carried):
         box = box_dict((x1, y1, x2, y2))
         score = round(min(max(s, 0.0), 1.0), 4)
         if c == "traffic_light":
@@ -193,7 +209,10 @@ def to_scene(det: Objects, width: int, height: int, margin: float = 2.0) -> dict
             continue
         else:
             trunc = x1 <= margin or y1 <= margin or x2 >= width - 1 - margin or y2 >= height - 1 - margin
-            objects.append({"key": len(objects), "cls": c, "score": score, "box": box, "truncated": bool(trunc)})
+            row = {"key": len(objects), "cls": c, "score": score, "box": box, "truncated": bool(trunc)}
+            if n:
+                row["carried"] = int(n)
+            objects.append(row)
     return {"objects": objects, "traffic_lights": lights}
 
 
@@ -258,8 +277,10 @@ class Detect(Stage):
 
     name = "detect"
     Config = DetectConfig
-    provides = ("objects", "objects.cls", "objects.score", "objects.box", "objects.truncated",
+    provides = ("objects", "objects.cls", "objects.score", "objects.box", "objects.truncated", "objects.carried",
                 "traffic_lights", "traffic_lights.score", "traffic_lights.box", "coco_signs")
+    needs_previous = True  # carried boxes are tracked from the previous image
+    stateful = True  # ... from the boxes of the previous frame
 
     def __init__(self, config: DetectConfig | None = None) -> None:
         super().__init__(config)
@@ -267,6 +288,7 @@ class Detect(Stage):
         self._files = None
         self._net = None
         self._second = None
+        self._memory: dict | None = None  # the last frame's road objects (stages.box_carry.carry)
         if c.backend == "files":
             if not c.boxes:
                 raise InputError("detect backend 'files' needs --set detect.boxes=PATH")
@@ -326,10 +348,16 @@ class Detect(Stage):
             if second:
                 det = det[(det.score >= c.score_threshold) | road_agrees(det, camera, c.geometry_fit, c.geometry_min_px)]
         if c.drop_parts:
-            det = drop_vehicle_doubles(drop_vehicle_parts(det))
+            det = drop_vehicle_doubles(drop_vehicle_parts(det), union=c.union_height)
         if c.confirm_people and c.backend == "nanodet":
             det = confirm_people(det, image, self._second_opinion, c.confirm_below)
         return det
+
+    def state_dict(self) -> dict | None:
+        return self._memory
+
+    def load_state(self, state: dict | None) -> None:
+        self._memory = state
 
     def process(self, ctx: Context) -> dict:
         c = self.config
@@ -340,6 +368,10 @@ class Detect(Stage):
             det = self.detect(ctx.frame.image, ctx.calib.camera)
         h = det.xyxy[:, 3] - det.xyxy[:, 1]
         det = det[(h >= c.min_height) & (c.keep_other | (det.cls != "other"))]
+        if self._files is None and c.carry and not ctx.frame.still:
+            memory = self._memory if ctx.previous is not None else None
+            images = (grey(ctx.previous.image), grey(ctx.frame.image)) if memory else (None, None)
+            det, self._memory = carry(*images, det, memory, c.carry, c.carry_after, c.carry_decay)
         scene = to_scene(det, k.width, k.height)
         stops = det[det.cls == "stop_sign"]
         ctx.provide("coco_signs", stops)

@@ -240,6 +240,20 @@ def test_part_boxes_of_a_vehicle_are_dropped_but_not_the_car_behind():
     assert drop_vehicle_doubles(det).key.tolist() == [0, 2]
 
 
+def test_a_box_over_a_car_and_what_shows_above_its_roof_is_dropped():
+    from twin.objects import Objects
+    from twin.stages.detect import drop_vehicle_doubles
+
+    det = Objects.create(np.array([[550, 156, 642, 236],  # a car
+                                   [548, 104, 649, 232],  # one box over it and the truck seen above its roof
+                                   [556, 133, 605, 183]]),  # that truck, farther away
+                         [0.39, 0.29, 0.3], ["car", "truck", "truck"])
+    assert drop_vehicle_doubles(det, union=1.25).key.tolist() == [0, 2]
+    assert drop_vehicle_doubles(det).key.tolist() == [0, 1, 2]  # union 0: kept
+    det.score[1] = 0.5  # the better-scored box of a truck holding a part box: the part goes, not the truck
+    assert drop_vehicle_doubles(det, union=1.25).key.tolist() == [1, 2]
+
+
 def test_the_road_vouches_for_unsure_objects_of_the_right_size():
     from twin.geometry import Camera, Intrinsics
     from twin.objects import Objects

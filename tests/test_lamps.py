@@ -12,7 +12,7 @@ import pytest
 
 from twin.plan import merge_fragment
 from twin.stage import Context, FrameInput
-from twin.stages.brake import Brake, BrakeConfig, BrakeFilter, brake_ratio, draw_brake
+from twin.stages.brake import Brake, BrakeConfig, BrakeFilter, brake_ratio, draw_brake, third_lamp
 from twin.stages.indicator import Indicator, IndicatorConfig, draw_blink_trace
 from twin.stages.lamp_signals import (REGIONS, blink_fit, classify_indicator, faces_camera, lamp_energy, lamp_regions,
                                       occluders_of, visible_mask)
@@ -329,3 +329,38 @@ def test_synthetic_sequence_reaches_the_targets(synth_metrics):
     assert m["brake_accuracy"] >= 0.95 and m["indicator_accuracy"] >= 0.95 and m["traffic_light_accuracy"] >= 0.95
     assert m["n_vehicles"] >= 100 and m["n_traffic_lights"] >= 40
     assert {"left", "hazard", "none"} <= set(m["indicator_confusion"])  # every kind of signal was counted
+
+
+# -- the high-mounted stop lamp -------------------------------------------------------------
+
+
+@pytest.mark.parametrize("body", ["white", "grey", "black", "red", "blue"])
+def test_third_lamp_lit_only_when_braking(body):
+    on, box = scene(brake=True, body=body)
+    off, _ = scene(brake=False, body=body)
+    assert third_lamp(on, box) and not third_lamp(off, box)
+
+
+def test_third_lamp_saturated_orange_counts_but_not_paint_or_small_boxes():
+    img, box = scene(brake=False)
+    x1, y1, w, h = int(box["x1"]), int(box["y1"]), 80, 50
+    sat = img.copy()  # an overexposed lamp's core: its red has clipped towards orange
+    cv2.rectangle(sat, (x1 + int(0.42 * w), y1 + int(0.03 * h)), (x1 + w - int(0.42 * w), y1 + int(0.08 * h)),
+                  (100, 200, 255), -1)
+    assert third_lamp(sat, box)
+    paint = img.copy()  # orange paint across the whole top: no lamp
+    cv2.rectangle(paint, (x1, y1), (x1 + w, y1 + int(0.35 * h)), (100, 200, 255), -1)
+    assert not third_lamp(paint, box)
+    assert third_lamp(sat, box, min_px=100) is None
+    # a nearer object's box over the lamp: its pixels do not count
+    assert not third_lamp(sat, box, occluders=[(box["x1"], box["y1"], box["x2"], box["y1"] + 10)])
+
+
+def test_a_lit_third_lamp_keeps_the_brake_on_where_the_ratio_cannot_tell():
+    """Overexposed tail lamps fail the red test (ratio stays low), and a track first seen
+    braking has no "off" to compare with: the high-mounted lamp still says braking."""
+    f, cfg = BrakeFilter(), BrakeConfig()
+    on = [f.update(0.1 * k, 0.02, cfg, third=k >= 1)[0] for k in range(6)]
+    assert on == [False, False, True, True, True, True]
+    on = [f.update(0.6 + 0.1 * k, 0.02, cfg, third=False)[0] for k in range(3)]
+    assert on == [True, False, False]  # dark in two of the last three frames: off

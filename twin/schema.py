@@ -17,7 +17,7 @@ from typing import Annotated, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
-SCHEMA_VERSION = "1.3"
+SCHEMA_VERSION = "1.4"
 SCHEMA_FILE = Path(__file__).with_name("scene.schema.json")
 
 Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
@@ -106,6 +106,8 @@ class Object(Model):
     score: float = Field(ge=0, le=1, description="detection confidence")
     box: Box2D | None = Field(None, description="2D box in the camera image")
     truncated: bool = Field(False, description="box touches the image border")
+    carried: int = Field(0, ge=0, description="frames since the detector last found it: its box was carried "
+                                               "through the misses by the image's feature tracks; 0 = detected")
     center: Vec3 | None = Field(None, description="centre of the 3D box in the ego frame, m")
     size: Size3 | None = Field(None, description="length (x), width (y), height (z) of the 3D box, m")
     yaw: float | None = Field(None, description="heading about ego z, rad; 0 = facing +x (same as ego)")
