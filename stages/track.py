@@ -204,12 +204,12 @@ class Tracker:
                 speed = float(np.hypot(*v))
                 o["velocity"] = [round(float(v[0]), 4), round(float(v[1]), 4), 0.0]
                 o["speed"] = round(speed, 4)
-                if speed > 2.0:
+                sigma = float(np.sqrt(max(np.trace(t.P[2:, 2:]) / 2, 0.0)))
+                if speed > max(2.0, cfg.moving_sigmas * sigma):  # a heading only from a velocity the filter is sure of
                     o["yaw"] = round(float(np.arctan2(v[1], v[0])), 4)
                 if ego_known:
                     # moving needs a speed clearly above the filter's own uncertainty; hysteresis:
                     # a moving track must slow well below the threshold to count as at rest
-                    sigma = float(np.sqrt(max(np.trace(t.P[2:, 2:]) / 2, 0.0)))
                     threshold = max(cfg.moving_speed, cfg.moving_sigmas * sigma)
                     t.moving = speed > (0.6 * threshold if t.moving else threshold)
                     t.was_moving |= t.moving

@@ -86,6 +86,7 @@ def test_units_change_the_labels():
     car = Object(cls="car", score=0.9, track_id=7, speed=10.0, motion="moving")
     assert object_label(car) == "car #7 10.0 m/s"  # the default, as the viewers' golden images have it
     assert object_label(car, "kmh") == "car #7 36.0 km/h"
+    assert object_label(car.model_copy(update={"carried": 2})) == "car #7 10.0 m/s (carried)"
     assert object_text(car, "mph") == "car #7 22.4 mph moving"
     assert "**speed**: 36.00 km/h" in object_info(car, "kmh")
     lead = Lead(object=0, track_id=7, cls="car", distance=12.0, lateral=0.0, closing_speed=5.0, ttc=2.4)

@@ -753,13 +753,16 @@ def lamp_size(obj_cls: str) -> float:
 
 
 def object_label(obj: Object, units: str = DEFAULT_UNITS) -> str:
-    """Class, track id and speed (in ``units``, :mod:`twin.units`) or else the motion state."""
+    """Class, track id and speed (in ``units``, :mod:`twin.units`) or else the motion state;
+    "carried" where the detector missed it and its box was carried by the image."""
     tid = f"#{obj.track_id}" if obj.track_id is not None else "#?"
     parts = [f"{obj.cls} {tid}"]
     if obj.speed is not None:
         parts.append(speed_text(obj.speed, units))
     elif obj.motion != "unknown":
         parts.append(obj.motion)
+    if obj.carried:
+        parts.append("(carried)")
     return " ".join(parts)
 
 
