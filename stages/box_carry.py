@@ -1,4 +1,5 @@
-"""Boxes carried through detector misses by the image: a helper of the detect stage (no stage).
+"""Boxes carried through detector misses by the image: helpers of the detect stage, and
+of the lead stage's time to contact from the lead's image growth (no stage).
 
 A box the detector found in the last frames but not in this one is moved by the
 Lucas-Kanade tracks of its own corners from the previous image into this one: a
@@ -19,12 +20,13 @@ from twin.objects import Objects, box_iou
 from twin.vocab import ROAD_CLASSES, VEHICLES
 
 
-def carry_box(prev: np.ndarray, cur: np.ndarray, box: np.ndarray, max_corners: int = 40, win: int = 15,
-              levels: int = 3, fb_max: float = 1.0, min_points: int = 6, min_share: float = 0.6,
-              max_scale: float = 0.25) -> np.ndarray | None:
-    """Where the object in ``box (4,)`` of ``prev`` is in ``cur``: the box moved by the
-    similarity of its corners' tracks, or None where fewer than ``min_points`` tracks (and
-    ``min_share`` of them) agree or the scale changed by more than ``max_scale``.
+def box_motion(prev: np.ndarray, cur: np.ndarray, box: np.ndarray, max_corners: int = 40, win: int = 15,
+               levels: int = 3, fb_max: float = 1.0, min_points: int = 6, min_share: float = 0.6) -> np.ndarray | None:
+    """The similarity ``(2, 3)`` (image px of ``prev`` to those of ``cur``) that moves the
+    object in ``box (4,)``: fitted (RANSAC) to the Lucas-Kanade tracks of its corners that
+    come back to where they started; None where fewer than ``min_points`` tracks (and
+    ``min_share`` of the corners) agree. Its scale is the object's image growth, the
+    inverse of its range's ratio between the frames.
 
     Corners come from the box shrunk by a tenth a side (its outline is half background);
     both images are cropped around the box with room for the pyramid's reach, since a
@@ -55,12 +57,27 @@ def carry_box(prev: np.ndarray, cur: np.ndarray, box: np.ndarray, max_corners: i
     M, inliers = cv2.estimateAffinePartial2D(src, dst, method=cv2.RANSAC, ransacReprojThreshold=1.5)
     if M is None or inliers is None or inliers.sum() < max(min_points, min_share * len(p)):
         return None
-    scale = float(np.hypot(M[0, 0], M[1, 0]))
+    M[:, 2] += lo - M[:, :2] @ lo  # crop pixels to image pixels
+    return M
+
+
+def similarity_scale(M: np.ndarray) -> float:
+    return float(np.hypot(M[0, 0], M[1, 0]))
+
+
+def carry_box(prev: np.ndarray, cur: np.ndarray, box: np.ndarray, max_scale: float = 0.25) -> np.ndarray | None:
+    """Where the object in ``box (4,)`` of ``prev`` is in ``cur``: the box moved by its
+    corners' similarity (:func:`box_motion`), or None where they do not agree or the scale
+    changed by more than ``max_scale``."""
+    M = box_motion(prev, cur, box)
+    if M is None:
+        return None
+    scale = similarity_scale(M)
     if abs(scale - 1.0) > max_scale:
         return None
-    centre = np.array([(x1 + x2) / 2, (y1 + y2) / 2]) - lo
-    moved = M[:, :2] @ centre + M[:, 2] + lo
-    half = np.array([w, h]) * scale / 2
+    x1, y1, x2, y2 = box
+    moved = M[:, :2] @ np.array([(x1 + x2) / 2, (y1 + y2) / 2]) + M[:, 2]
+    half = np.array([x2 - x1, y2 - y1]) * scale / 2
     return np.array([moved[0] - half[0], moved[1] - half[1], moved[0] + half[0], moved[1] + half[1]])
 
 
@@ -83,6 +100,15 @@ def follow(prev_boxes: np.ndarray, prev_cls: list[str], boxes: np.ndarray, cls: 
         if out[i] < 0 and j not in out and same_kind(cls[i], prev_cls[j]):
             out[i] = j
     return out
+
+
+def continues(det: Objects, memory: dict | None) -> np.ndarray | None:
+    """``(N,)`` bool: the detections that continue a road object of the last frame's
+    ``memory`` (:func:`follow`); None without a memory."""
+    if not memory:
+        return None
+    prev = np.asarray(memory["xyxy"], np.float64).reshape(-1, 4)
+    return follow(prev, list(memory["cls"]), det.xyxy, det.cls.tolist()) >= 0
 
 
 def carry(prev: np.ndarray | None, cur: np.ndarray | None, det: Objects, memory: dict | None, frames: int = 3,

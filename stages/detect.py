@@ -23,7 +23,7 @@ from twin.objects import Objects, box_containment, box_dict, box_iou
 from twin.stage import Context, Stage, StageConfig, option
 from twin.vocab import COCO_TO_TWIN, PART_PRONE, ROAD_CLASSES, VEHICLES
 
-from .box_carry import carry
+from .box_carry import carry, continues
 from .draw import draw_boxes
 
 
@@ -44,6 +44,7 @@ class DetectConfig(StageConfig):
     union_height: float = option(1.25, 0)  # ... and vehicle boxes this much taller than a better one they hold (0: keep)
     confirm_people: bool = True  # nanodet: a second network (CenterNet) re-checks unsure people (confirm_people)
     confirm_below: float = option(0.6, 0, 1)  # ... those scored under this
+    confirm_vehicles_below: float = option(0.6, 0, 1)  # nanodet: ... and vehicles scored under this (0: none)
     # detectors: a road object whose height, standing where its box meets the road, is
     # outside these multiples of its class height is dropped (0 = no limit; road_geometry)
     height_ratio_min: float = option(0.55, 0)
@@ -167,24 +168,28 @@ def crop_around(image: np.ndarray, box, context: float = 3.0, min_side: int = 96
 
 
 def confirm_people(det: Objects, image: np.ndarray, second, below: float = 0.6, min_score: float = 0.2,
-                   min_iou: float = 0.3, max_checks: int = 8) -> Objects:
-    """Without the people that a second detector does not see. Each person box scored
-    under ``below`` is looked at again in a crop around it (:func:`crop_around`), where
-    the person fills about a third of the second network's input; it stays when
-    ``second(crop)`` (``boxes`` in crop pixels, ``scores``, class names) holds a person of
-    score ``min_score`` or more overlapping it by IoU ``min_iou``. At most ``max_checks``
-    boxes a frame are checked, the least confident first; the others stay.
+                   min_iou: float = 0.3, max_checks: int = 8, family: frozenset[str] = frozenset({"person"}),
+                   known: np.ndarray | None = None) -> Objects:
+    """Without the people (or other ``family`` members) that a second detector does not
+    see. Each box of the family scored under ``below`` is looked at again in a crop around
+    it (:func:`crop_around`), where it fills about a third of the second network's input;
+    it stays when ``second(crop)`` (``boxes`` in crop pixels, ``scores``, class names)
+    holds one of the family of score ``min_score`` or more overlapping it by IoU
+    ``min_iou``. At most ``max_checks`` boxes a frame are checked, the least confident
+    first; the others stay, and so do the ``known`` ones (``(N,)`` bool: in a video, those
+    continuing an object kept in the last frame, already checked).
 
     Two networks built and trained apart rarely share a mistake: on the real frames
     here NanoDet's unsure people that CenterNet did not confirm were all tail lights,
     headrests, a fire hydrant, a tanker's flank and a crossing sign, and the people it
     confirmed all real (scores 0.46-0.81 against none above 0.1)."""
-    unsure = [i for i in np.argsort(det.score) if det.cls[i] == "person" and det.score[i] < below]
+    unsure = [i for i in np.argsort(det.score) if det.cls[i] in family and det.score[i] < below
+              and (known is None or not known[i])]
     drop = set()
     for i in unsure[:max_checks]:
         crop, x0, y0 = crop_around(image, det.xyxy[i])
         boxes, scores, classes = second(crop)
-        ok = (np.array([c == "person" for c in classes], bool) & (np.asarray(scores) >= min_score))
+        ok = (np.array([c in family for c in classes], bool) & (np.asarray(scores) >= min_score))
         if not ok.any() or box_iou(det.xyxy[i:i + 1], np.asarray(boxes)[ok] + [x0, y0, x0, y0]).max() < min_iou:
             drop.add(int(i))
     if not drop:
@@ -333,10 +338,12 @@ class Detect(Stage):
         boxes, scores, ids = self._second.detect(crop)
         return boxes, scores, [COCO_TO_TWIN.get(self._second.class_names[i], "other") for i in ids.tolist()]
 
-    def detect(self, image: np.ndarray, camera: Camera | None = None) -> Objects:
+    def detect(self, image: np.ndarray, camera: Camera | None = None, memory: dict | None = None) -> Objects:
         """The network's objects in ``image``; with the ``camera`` the road's geometry
         refuses impossible ones (:func:`road_geometry`) and vouches for unsure ones
-        (:func:`road_agrees`, scored from ``geometry_score``)."""
+        (:func:`road_agrees`, scored from ``geometry_score``); a second network checks
+        unsure people and vehicles (:func:`confirm_people`), except those that continue
+        an object of the last frame's ``memory`` (:func:`stages.box_carry.carry`)."""
         c = self.config
         net = self._network()
         second = camera is not None and 0 < c.geometry_score < c.score_threshold
@@ -349,8 +356,12 @@ class Detect(Stage):
                 det = det[(det.score >= c.score_threshold) | road_agrees(det, camera, c.geometry_fit, c.geometry_min_px)]
         if c.drop_parts:
             det = drop_vehicle_doubles(drop_vehicle_parts(det), union=c.union_height)
-        if c.confirm_people and c.backend == "nanodet":
-            det = confirm_people(det, image, self._second_opinion, c.confirm_below)
+        if c.backend == "nanodet" and (c.confirm_people or c.confirm_vehicles_below):
+            if c.confirm_people:
+                det = confirm_people(det, image, self._second_opinion, c.confirm_below, known=continues(det, memory))
+            if c.confirm_vehicles_below:
+                det = confirm_people(det, image, self._second_opinion, c.confirm_vehicles_below, family=VEHICLES,
+                                     known=continues(det, memory))
         return det
 
     def state_dict(self) -> dict | None:
@@ -365,7 +376,8 @@ class Detect(Stage):
         if self._files is not None:  # replayed boxes are taken as they are
             det = self._files.get(frame_key(ctx.frame.image_path, ctx.frame.index))
         else:
-            det = self.detect(ctx.frame.image, ctx.calib.camera)
+            video = c.carry and not ctx.frame.still and ctx.previous is not None
+            det = self.detect(ctx.frame.image, ctx.calib.camera, self._memory if video else None)
         h = det.xyxy[:, 3] - det.xyxy[:, 1]
         det = det[(h >= c.min_height) & (c.keep_other | (det.cls != "other"))]
         if self._files is None and c.carry and not ctx.frame.still:

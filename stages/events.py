@@ -14,7 +14,9 @@ event this frame, with the distance to them (ego x, m) where there is one:
   takes it in ``path_horizon`` s;
 - ``lead_vehicle_braking``: the lead's brake lamps lit;
 - ``forward_collision_warning``: time to collision with the lead under ``fcw_ttc`` in
-  ``fcw_confirm`` frames in a row (a track's first velocity can be a glitch).
+  ``fcw_confirm`` frames in a row (a track's first velocity can be a glitch), and, where
+  the lead's image growth is known, its time to contact too (a jump in the lifted range,
+  from a box edge found elsewhere, moves none of its corners).
 
 Hysteresis (:class:`EventLatch`): an event starts when its cause meets the trigger and
 ends only when the cause is ``release`` beyond it (distance rules: 15 % farther; the
@@ -122,8 +124,9 @@ def causes(scene: dict, limit: dict | None, c: EventsConfig, scale: float = 1.0)
         if car.get("brake") == "on":
             out.append({"kind": "lead_vehicle_braking", "distance": lead["distance"], "track_id": lead.get("track_id"),
                         "message": f"{lead['cls']} ahead braking, {lead['distance']:.0f} m"})
-        ttc = lead.get("ttc")
-        if ttc is not None and ttc <= c.fcw_ttc * scale:
+        ttc, growth = lead.get("ttc"), lead.get("expansion")
+        # where the image's growth is known it must agree: a range that jumps is no approach
+        if ttc is not None and ttc <= c.fcw_ttc * scale and (growth is None or growth * c.fcw_ttc * scale >= 1.0):
             out.append({"kind": "forward_collision_warning", "distance": lead["distance"],
                         "track_id": lead.get("track_id"), "message": f"collision in {ttc:.1f} s"})
     for e in out:

@@ -10,6 +10,13 @@ length, the distance from the ego origin (on the ground below the camera) to its
 Its closing speed is the ego speed less the object's world velocity along x (positive
 when the gap shrinks; unknown without both), and its time to collision the gap over that
 speed when it closes faster than ``min_closing``.
+
+The image says the same apart from any range: the lead's ``expansion``, how fast its image
+grows (``d ln(scale) / dt``, 1/s), whose inverse is the time to contact. It is the scale
+of the similarity of its own corners' tracks between the frames
+(:func:`stages.box_carry.box_motion`), averaged over the last ``expansion_window`` s of
+its track: a box edge that jumps (a bottom edge found lower, the range read 1.5 m nearer)
+moves no corner, so a warning can ask both cues to agree.
 """
 
 from __future__ import annotations
@@ -18,9 +25,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from twin.flowfield import grey
+from twin.objects import box_array
 from twin.path import in_path
 from twin.stage import Context, Stage, StageConfig, option
 from twin.vocab import ROAD_CLASSES
+
+from .box_carry import box_motion, similarity_scale
 
 
 @dataclass
@@ -28,6 +39,7 @@ class LeadConfig(StageConfig):
     half_width: float = option(1.5, gt=0)  # m either side of the driven arc where no ego lane is seen
     max_range: float = option(80.0, gt=0)  # m: objects farther ahead are not the lead
     min_closing: float = option(0.3, 0)  # m/s: slower closing has no time to collision
+    expansion_window: float = option(0.5, gt=0)  # s of the lead's image growth averaged into its expansion
 
 
 def lead_object(rows: list[dict], lanes: list[dict], ego: dict, c: LeadConfig) -> dict | None:
@@ -57,13 +69,40 @@ class Lead(Stage):
 
     name = "lead"
     Config = LeadConfig
-    uses = ("objects.center", "objects.size", "objects.velocity", "objects.track_id", "lanes", "ego")
+    uses = ("objects.center", "objects.size", "objects.velocity", "objects.track_id", "objects.box", "lanes", "ego")
     provides = ("lead",)
+    needs_previous = True  # the lead's growth between the frames
+    stateful = True  # ... averaged along its track
 
-    @property
-    def needs_image(self) -> bool:
-        return False
+    def __init__(self, config: LeadConfig | None = None) -> None:
+        super().__init__(config)
+        self.track: int | None = None  # the last frame's lead track
+        self.box: list | None = None  # ... its box
+        self.rates: list = []  # (timestamp, d ln scale / dt) of that track
 
     def process(self, ctx: Context) -> dict:
         ego = ctx.get("ego") or ctx.frame.ego or {}
-        return {"lead": lead_object(ctx.get("objects") or [], ctx.get("lanes") or [], ego, self.config)}
+        rows = ctx.get("objects") or []
+        lead = lead_object(rows, ctx.get("lanes") or [], ego, self.config)
+        t = ctx.frame.timestamp
+        tid = lead.get("track_id") if lead else None
+        if tid is None or tid != self.track or ctx.previous is None:
+            self.rates = []
+        elif self.box is not None:
+            M = box_motion(grey(ctx.previous.image), grey(ctx.frame.image), np.array(self.box))
+            dt = t - ctx.previous.timestamp
+            if M is not None and dt > 0:
+                self.rates.append((t, float(np.log(similarity_scale(M))) / dt))
+        self.rates = [(u, r) for u, r in self.rates if u > t - self.config.expansion_window - 1e-6]
+        if lead is not None and self.rates:
+            lead["expansion"] = round(float(np.mean([r for _, r in self.rates])), 4)
+        box = next((r.get("box") for r in rows if lead is not None and r.get("key") == lead["object"]), None)
+        self.track, self.box = tid, (box_array(box).tolist() if box and tid is not None else None)
+        return {"lead": lead}
+
+    def state_dict(self) -> dict:
+        return {"track": self.track, "box": self.box, "rates": self.rates}
+
+    def load_state(self, state: dict | None) -> None:
+        state = state or {}
+        self.track, self.box, self.rates = state.get("track"), state.get("box"), list(state.get("rates", []))

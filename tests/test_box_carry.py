@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from twin.objects import Objects
-from twin.stages.box_carry import carry, carry_box, follow
+from twin.stages.box_carry import carry, carry_box, continues, follow
 
 
 def textured(seed: int = 0, size: tuple[int, int] = (240, 320)) -> np.ndarray:
@@ -88,3 +88,10 @@ def test_lights_and_signs_are_not_carried():
         _, memory = carry(a, a, dets(box_a, cls="traffic_light"), memory)
     out, memory = carry(a, b, dets(), memory)
     assert len(out) == 0 and memory["xyxy"] == []
+
+
+def test_continues_marks_boxes_that_follow_the_last_frame():
+    memory = {"xyxy": [[0, 0, 10, 10]], "cls": ["car"], "score": [0.8], "hits": [1], "carried": [0]}
+    det = dets([1, 0, 11, 10], [50, 0, 60, 10])
+    assert continues(det, memory).tolist() == [True, False]
+    assert continues(det, None) is None

@@ -179,6 +179,19 @@ def test_confirm_people(people, box, score, kept, checked):
     assert second.calls == checked
 
 
+def test_confirm_vehicles_and_skip_the_known():
+    from twin.vocab import VEHICLES
+
+    img = _scene()
+    second = FakeSecond(img, [])  # sees no vehicle anywhere
+    det = Objects.create(np.array([[21, 11, 41, 61], [200, 50, 300, 150], [300, 50, 380, 120]], np.float64),
+                         np.array([0.4, 0.5, 0.7]), ["person", "truck", "car"])
+    out = confirm_people(det, img, second, below=0.6, family=VEHICLES)
+    assert out.cls.tolist() == ["person", "car"] and second.calls == 1  # the unsure truck goes, the sure car stays
+    out = confirm_people(det, img, second, below=0.6, family=VEHICLES, known=np.array([False, True, False]))
+    assert len(out) == 3 and second.calls == 1  # a box continuing last frame's kept object: already checked
+
+
 def test_crop_around_pads_beyond_the_border():
     img = _scene()
     crop, x0, y0 = crop_around(img, (0, 0, 20, 50), context=3.0, min_side=96)

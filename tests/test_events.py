@@ -94,6 +94,18 @@ def test_a_collision_warning_needs_two_frames_and_ends_with_its_cause():
     assert got == [0, 1, 0, 0]  # confirmed on the second frame, gone when the gap stops closing
 
 
+def test_a_collision_warning_needs_the_image_to_grow_where_its_growth_is_known():
+    car = {"cls": "car", "center": [12.0, 0.0, 0.8], "track_id": 5}
+
+    def fcw(expansion):
+        lead = {"object": 0, "track_id": 5, "cls": "car", "distance": 10.0, "ttc": 2.0, "expansion": expansion}
+        return kinds(causes({"objects": [car], "lead": lead, "ego": {"speed": 10.0}}, None, C))
+
+    assert fcw(None) == ["forward_collision_warning"]  # growth not known yet: the range alone
+    assert fcw(0.5) == ["forward_collision_warning"]  # the image says contact in 2 s too
+    assert fcw(0.02) == [] and fcw(-0.1) == []  # a range that jumped while the image did not grow
+
+
 def test_eval_events_runs_the_pipeline_against_the_rules_on_the_truth():
     import json
     import subprocess

@@ -46,3 +46,36 @@ def test_lane_lines_are_carried_on_past_their_ends():
 
     pts = [[5.0, 1.0, 0.0], [10.0, 1.5, 0.0]]
     np.testing.assert_allclose(lane_y(pts, np.array([0.0, 7.5, 20.0])), [0.5, 1.25, 2.5])
+
+
+def test_the_lead_stage_measures_the_growth_of_its_image():
+    """A textured car's image growing 5 % a frame at 10 Hz: expansion ln(1.05)/0.1."""
+    import cv2
+    import numpy as np
+
+    from twin.stage import Context, FrameInput
+    from twin.stages.lead import Lead
+
+    from .test_box_carry import textured
+
+    def frame(i: int, scale: float) -> tuple[FrameInput, dict]:
+        img = np.full((240, 320), 90, np.uint8)
+        w, h = round(80 * scale), round(60 * scale)
+        x0, y0 = 140 - w // 2, 110 - h // 2
+        img[y0:y0 + h, x0:x0 + w] = cv2.resize(textured(3, (60, 80)), (w, h), interpolation=cv2.INTER_LINEAR)
+        bgr = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+        f = FrameInput(i, 0.1 * i, None, load_image=lambda: bgr)
+        row = {"key": 0, "cls": "car", "track_id": 3, "center": [10.0, 0.0, 0.75], "size": [4.5, 1.8, 1.5],
+               "box": {"x1": x0, "y1": y0, "x2": x0 + w, "y2": y0 + h}}
+        return f, row
+
+    stage, prev, got = Lead(), None, []
+    for i in range(4):
+        f, row = frame(i, 1.05 ** i)
+        lead = stage.process(Context(f, prev, {"objects": [row], "ego": {"speed": 5.0, "yaw_rate": 0.0}}))["lead"]
+        got.append(lead.get("expansion"))
+        prev = f
+    assert got[0] is None
+    assert got[-1] == pytest.approx(np.log(1.05) / 0.1, rel=0.15)
+    stage.load_state(stage.state_dict())  # plain data: a checkpoint round-trips
+    assert stage.rates and stage.track == 3

@@ -169,6 +169,9 @@ class Lead(Model):
     lateral: float = Field(description="its centre's y, m")
     closing_speed: float | None = Field(None, description="how fast the gap shrinks, m/s (negative: it grows)")
     ttc: float | None = Field(None, ge=0, description="time to collision at that closing speed, s")
+    expansion: float | None = Field(None, description="how fast its image grows, d ln(scale)/dt, 1/s: the inverse "
+                                                      "of the time to contact from the image alone; null before its "
+                                                      "track has two frames")
 
 
 class Frame(Model):
