@@ -67,6 +67,7 @@ class BrakeConfig(StageConfig):
     max_age: int = option(10, 0)  # frames a track's lamp memory is kept without the track
     third_lamp: bool = True  # cars: a lit high-mounted stop lamp means braking (third_lamp)
     third_min_px: float = option(60.0, 0)  # box width from which that lamp is looked for (it is 1/6 of it)
+    third_cr_min: float = option(30.0, 0, 127)  # Cr above neutral of its lit pixels (an unlit lens, orange paint: ~25)
 
 
 def brake_pixels(ycc: np.ndarray, y_thresh: float, cr_min: float, red_hue: float = 1.5) -> np.ndarray:
@@ -138,7 +139,7 @@ def brake_ratio(image: np.ndarray, box: dict, cfg: BrakeConfig | None = None, wa
 
 
 def third_lamp(image: np.ndarray, box: dict, min_px: float = 60.0, brighter: float = 1.5, y_min: float = 90.0,
-               cr_min: float = 20.0, aspect: float = 3.0, width: tuple[float, float] = (0.1, 0.3),
+               cr_min: float = 30.0, aspect: float = 3.0, width: tuple[float, float] = (0.1, 0.3),
                centred: float = 0.12, occluders: list | None = None) -> bool | None:
     """Whether a car box shows a lit high-mounted stop lamp: in the middle two fifths of
     its top third, a blob of pixels at least ``brighter`` times that region's median
@@ -238,20 +239,22 @@ class Brake(Stage):
         for o in objects:
             if o.get("cls") in VEHICLES:
                 o["brake"] = "unknown"  # unless measured below: too small, untracked, seen from the front
-        todo = [o for o in vehicle_boxes(objects, c.min_height) if not faces_camera(o)]
-        image = ctx.frame.image if todo else None
+        vehicles = list(vehicle_boxes(objects, c.min_height))
+        image = ctx.frame.image if vehicles else None
         shown = []
-        for o in todo:
-            ratio, info = brake_ratio(image, o["box"], c, want_mask=True, occluders=occluders_of(o, objects))
+        for o in vehicles:
+            occ = occluders_of(o, objects)
+            third = third_lamp(image, o["box"], c.third_min_px, cr_min=c.third_cr_min, occluders=occ) \
+                if c.third_lamp and o["cls"] == "car" else None
+            if faces_camera(o) and not third:  # a lit red lamp up there is a rear, whatever the track's heading
+                continue
+            ratio, info = brake_ratio(image, o["box"], c, want_mask=True, occluders=occ)
             f = self.filters.setdefault(int(o["track_id"]), BrakeFilter())
             f.last_frame = self.frame_no
             if ratio is None:  # lamps hidden: the last state holds, if any
                 o["brake"] = ("on" if f.on else "off") if f.baseline is not None else "unknown"
                 continue
-            occ = occluders_of(o, objects)
             energies = tuple(lamp_energy(image, info["rects"][k], occ) for k in ("left", "right"))
-            third = third_lamp(image, o["box"], c.third_min_px, occluders=occ) if c.third_lamp and o["cls"] == "car" \
-                else None
             on, steady, base = f.update(ctx.frame.timestamp, ratio, c, energies, third)
             o["brake"] = "on" if on else "off"
             shown.append((o, info, steady, base))

@@ -364,3 +364,19 @@ def test_a_lit_third_lamp_keeps_the_brake_on_where_the_ratio_cannot_tell():
     assert on == [False, False, True, True, True, True]
     on = [f.update(0.6 + 0.1 * k, 0.02, cfg, third=False)[0] for k in range(3)]
     assert on == [True, False, False]  # dark in two of the last three frames: off
+
+
+def test_a_lit_third_lamp_is_a_rear_whatever_the_heading_says():
+    """A young track's noisy velocity can point at the camera; red lamps lit up on top
+    still show its rear, so its brake is measured, not "unknown"."""
+    img, box = scene(brake=True)
+    stage = Brake()
+    car = {"key": 0, "cls": "car", "track_id": 1, "box": box, "yaw": 3.1}
+    got = []
+    for i in range(3):
+        f = FrameInput(i, 0.1 * i, None, load_image=lambda: img)
+        got.append(stage.process(Context(f, None, {"objects": [dict(car)]}))["objects"][0]["brake"])
+    assert got[-1] == "on"
+    dark, _ = scene(brake=False)
+    f = FrameInput(3, 0.3, None, load_image=lambda: dark)
+    assert Brake().process(Context(f, None, {"objects": [dict(car)]}))["objects"][0]["brake"] == "unknown"
