@@ -23,7 +23,7 @@ from twin.objects import Objects, box_containment, box_dict, box_iou
 from twin.stage import Context, Stage, StageConfig, option
 from twin.vocab import COCO_TO_TWIN, PART_PRONE, ROAD_CLASSES, VEHICLES
 
-from .box_carry import carry, continues
+from .box_carry import carry, continues, follow
 from .draw import draw_boxes
 
 
@@ -45,6 +45,8 @@ class DetectConfig(StageConfig):
     confirm_people: bool = True  # nanodet: a second network (CenterNet) re-checks unsure people (confirm_people)
     confirm_below: float = option(0.6, 0, 1)  # ... those scored under this
     confirm_vehicles_below: float = option(0.6, 0, 1)  # nanodet: ... and vehicles scored under this (0: none)
+    confirm_vehicles_max: int = option(4, 0)  # ... at most this many a frame, the least sure first (each ~40 ms)
+    recheck: int = option(5, 1)  # video: a box the second network refused stays refused this many frames while it lasts
     # detectors: a road object whose height, standing where its box meets the road, is
     # outside these multiples of its class height is dropped (0 = no limit; road_geometry)
     height_ratio_min: float = option(0.55, 0)
@@ -169,7 +171,7 @@ def crop_around(image: np.ndarray, box, context: float = 3.0, min_side: int = 96
 
 def confirm_people(det: Objects, image: np.ndarray, second, below: float = 0.6, min_score: float = 0.2,
                    min_iou: float = 0.3, max_checks: int = 8, family: frozenset[str] = frozenset({"person"}),
-                   known: np.ndarray | None = None) -> Objects:
+                   known: np.ndarray | None = None, refused: np.ndarray | None = None) -> Objects:
     """Without the people (or other ``family`` members) that a second detector does not
     see. Each box of the family scored under ``below`` is looked at again in a crop around
     it (:func:`crop_around`), where it fills about a third of the second network's input;
@@ -177,7 +179,8 @@ def confirm_people(det: Objects, image: np.ndarray, second, below: float = 0.6, 
     holds one of the family of score ``min_score`` or more overlapping it by IoU
     ``min_iou``. At most ``max_checks`` boxes a frame are checked, the least confident
     first; the others stay, and so do the ``known`` ones (``(N,)`` bool: in a video, those
-    continuing an object kept in the last frame, already checked).
+    continuing an object kept in the last frame, already checked). The ``refused`` ones
+    (``(N,)`` bool: continuing a box refused a moment ago) go without a check.
 
     Two networks built and trained apart rarely share a mistake: on the real frames
     here NanoDet's unsure people that CenterNet did not confirm were all tail lights,
@@ -185,7 +188,8 @@ def confirm_people(det: Objects, image: np.ndarray, second, below: float = 0.6, 
     confirmed all real (scores 0.46-0.81 against none above 0.1)."""
     unsure = [i for i in np.argsort(det.score) if det.cls[i] in family and det.score[i] < below
               and (known is None or not known[i])]
-    drop = set()
+    drop = {int(i) for i in unsure if refused is not None and refused[i]}
+    unsure = [i for i in unsure if i not in drop]
     for i in unsure[:max_checks]:
         crop, x0, y0 = crop_around(image, det.xyxy[i])
         boxes, scores, classes = second(crop)
@@ -294,6 +298,7 @@ class Detect(Stage):
         self._net = None
         self._second = None
         self._memory: dict | None = None  # the last frame's road objects (stages.box_carry.carry)
+        self._refused: dict = {}  # the boxes the second network refused this frame, and how long ago first
         if c.backend == "files":
             if not c.boxes:
                 raise InputError("detect backend 'files' needs --set detect.boxes=PATH")
@@ -343,7 +348,8 @@ class Detect(Stage):
         refuses impossible ones (:func:`road_geometry`) and vouches for unsure ones
         (:func:`road_agrees`, scored from ``geometry_score``); a second network checks
         unsure people and vehicles (:func:`confirm_people`), except those that continue
-        an object of the last frame's ``memory`` (:func:`stages.box_carry.carry`)."""
+        an object of the last frame's ``memory`` (:func:`stages.box_carry.carry`); boxes
+        continuing one it refused in the last ``recheck`` frames go unchecked."""
         c = self.config
         net = self._network()
         second = camera is not None and 0 < c.geometry_score < c.score_threshold
@@ -357,11 +363,23 @@ class Detect(Stage):
         if c.drop_parts:
             det = drop_vehicle_doubles(drop_vehicle_parts(det), union=c.union_height)
         if c.backend == "nanodet" and (c.confirm_people or c.confirm_vehicles_below):
+            before = det
+            gone = (memory or {}).get("refused") or {}
+            j = follow(np.asarray(gone.get("xyxy", []), np.float64).reshape(-1, 4), list(gone.get("cls", [])),
+                       det.xyxy, det.cls.tolist(), min_iou=0.5)
+            age = np.array([gone["age"][k] + 1 if k >= 0 else 0 for k in j], int)
+            cached = (j >= 0) & (age < c.recheck)
+            by_key = dict(zip(det.key.tolist(), range(len(det))))
             if c.confirm_people:
-                det = confirm_people(det, image, self._second_opinion, c.confirm_below, known=continues(det, memory))
+                det = confirm_people(det, image, self._second_opinion, c.confirm_below, known=continues(det, memory),
+                                     refused=cached[[by_key[k] for k in det.key.tolist()]])
             if c.confirm_vehicles_below:
-                det = confirm_people(det, image, self._second_opinion, c.confirm_vehicles_below, family=VEHICLES,
-                                     known=continues(det, memory))
+                det = confirm_people(det, image, self._second_opinion, c.confirm_vehicles_below,
+                                     max_checks=c.confirm_vehicles_max, family=VEHICLES, known=continues(det, memory),
+                                     refused=cached[[by_key[k] for k in det.key.tolist()]])
+            out = [i for i, k in enumerate(before.key.tolist()) if k not in set(det.key.tolist())]
+            self._refused = {"xyxy": before.xyxy[out].round(2).tolist(), "cls": [before.cls[i] for i in out],
+                             "age": [int(age[i]) if cached[i] else 0 for i in out]}
         return det
 
     def state_dict(self) -> dict | None:
@@ -384,6 +402,8 @@ class Detect(Stage):
             memory = self._memory if ctx.previous is not None else None
             images = (grey(ctx.previous.image), grey(ctx.frame.image)) if memory else (None, None)
             det, self._memory = carry(*images, det, memory, c.carry, c.carry_after, c.carry_decay)
+            self._memory["refused"] = self._refused
+        self._refused = {}
         scene = to_scene(det, k.width, k.height)
         stops = det[det.cls == "stop_sign"]
         ctx.provide("coco_signs", stops)

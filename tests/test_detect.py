@@ -190,6 +190,8 @@ def test_confirm_vehicles_and_skip_the_known():
     assert out.cls.tolist() == ["person", "car"] and second.calls == 1  # the unsure truck goes, the sure car stays
     out = confirm_people(det, img, second, below=0.6, family=VEHICLES, known=np.array([False, True, False]))
     assert len(out) == 3 and second.calls == 1  # a box continuing last frame's kept object: already checked
+    out = confirm_people(det, img, second, below=0.6, family=VEHICLES, refused=np.array([False, True, False]))
+    assert out.cls.tolist() == ["person", "car"] and second.calls == 1  # refused a moment ago: gone, unchecked
 
 
 def test_crop_around_pads_beyond_the_border():
