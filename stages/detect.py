@@ -42,7 +42,7 @@ class DetectConfig(StageConfig):
     min_height: float = option(8.0, 0)  # px; smaller boxes are noise at any range that matters
     drop_parts: bool = True  # drop people / bikes inside a vehicle's box and vehicles' part boxes (drop_vehicle_*)
     union_height: float = option(1.25, 0)  # ... and vehicle boxes this much taller than a better one they hold (0: keep)
-    confirm_people: bool = True  # nanodet: a second network (CenterNet) re-checks unsure people (confirm_people)
+    confirm_people: bool = True  # nanodet: a second network (CenterNet) re-checks unsure people (confirm_unsure)
     confirm_below: float = option(0.6, 0, 1)  # ... those scored under this
     confirm_vehicles_below: float = option(0.6, 0, 1)  # nanodet: ... and vehicles scored under this (0: none)
     confirm_vehicles_max: int = option(4, 0)  # ... at most this many a frame, the least sure first (each ~40 ms)
@@ -169,7 +169,7 @@ def crop_around(image: np.ndarray, box, context: float = 3.0, min_side: int = 96
     return crop, x0, y0
 
 
-def confirm_people(det: Objects, image: np.ndarray, second, below: float = 0.6, min_score: float = 0.2,
+def confirm_unsure(det: Objects, image: np.ndarray, second, below: float = 0.6, min_score: float = 0.2,
                    min_iou: float = 0.3, max_checks: int = 8, family: frozenset[str] = frozenset({"person"}),
                    known: np.ndarray | None = None, refused: np.ndarray | None = None) -> Objects:
     """Without the people (or other ``family`` members) that a second detector does not
@@ -298,7 +298,6 @@ class Detect(Stage):
         self._net = None
         self._second = None
         self._memory: dict | None = None  # the last frame's road objects (stages.box_carry.carry)
-        self._refused: dict = {}  # the boxes the second network refused this frame, and how long ago first
         if c.backend == "files":
             if not c.boxes:
                 raise InputError("detect backend 'files' needs --set detect.boxes=PATH")
@@ -343,14 +342,20 @@ class Detect(Stage):
         boxes, scores, ids = self._second.detect(crop)
         return boxes, scores, [COCO_TO_TWIN.get(self._second.class_names[i], "other") for i in ids.tolist()]
 
-    def detect(self, image: np.ndarray, camera: Camera | None = None, memory: dict | None = None) -> Objects:
-        """The network's objects in ``image``; with the ``camera`` the road's geometry
+    def detect(self, image: np.ndarray, camera: Camera | None = None) -> Objects:
+        """The network's objects in ``image`` of a still (see :meth:`find`)."""
+        return self.find(image, camera)[0]
+
+    def find(self, image: np.ndarray, camera: Camera | None = None, memory: dict | None = None) -> tuple[Objects, dict]:
+        """The network's objects in ``image``, and the boxes the second network refused
+        (``xyxy``, ``cls``, ``age``: frames since first refused). With the ``camera`` the road's geometry
         refuses impossible ones (:func:`road_geometry`) and vouches for unsure ones
         (:func:`road_agrees`, scored from ``geometry_score``); a second network checks
-        unsure people and vehicles (:func:`confirm_people`), except those that continue
+        unsure people and vehicles (:func:`confirm_unsure`), except those that continue
         an object of the last frame's ``memory`` (:func:`stages.box_carry.carry`); boxes
         continuing one it refused in the last ``recheck`` frames go unchecked."""
         c = self.config
+        refused: dict = {}
         net = self._network()
         second = camera is not None and 0 < c.geometry_score < c.score_threshold
         boxes, scores, ids = net.detect(image, score_threshold=c.geometry_score if second else c.score_threshold,
@@ -371,16 +376,16 @@ class Detect(Stage):
             cached = (j >= 0) & (age < c.recheck)
             by_key = dict(zip(det.key.tolist(), range(len(det))))
             if c.confirm_people:
-                det = confirm_people(det, image, self._second_opinion, c.confirm_below, known=continues(det, memory),
+                det = confirm_unsure(det, image, self._second_opinion, c.confirm_below, known=continues(det, memory),
                                      refused=cached[[by_key[k] for k in det.key.tolist()]])
             if c.confirm_vehicles_below:
-                det = confirm_people(det, image, self._second_opinion, c.confirm_vehicles_below,
+                det = confirm_unsure(det, image, self._second_opinion, c.confirm_vehicles_below,
                                      max_checks=c.confirm_vehicles_max, family=VEHICLES, known=continues(det, memory),
                                      refused=cached[[by_key[k] for k in det.key.tolist()]])
             out = [i for i, k in enumerate(before.key.tolist()) if k not in set(det.key.tolist())]
-            self._refused = {"xyxy": before.xyxy[out].round(2).tolist(), "cls": [before.cls[i] for i in out],
-                             "age": [int(age[i]) if cached[i] else 0 for i in out]}
-        return det
+            refused = {"xyxy": before.xyxy[out].round(2).tolist(), "cls": [before.cls[i] for i in out],
+                       "age": [int(age[i]) if cached[i] else 0 for i in out]}
+        return det, refused
 
     def state_dict(self) -> dict | None:
         return self._memory
@@ -391,19 +396,19 @@ class Detect(Stage):
     def process(self, ctx: Context) -> dict:
         c = self.config
         k = ctx.calib.camera.intrinsics
+        refused: dict = {}
         if self._files is not None:  # replayed boxes are taken as they are
             det = self._files.get(frame_key(ctx.frame.image_path, ctx.frame.index))
         else:
             video = c.carry and not ctx.frame.still and ctx.previous is not None
-            det = self.detect(ctx.frame.image, ctx.calib.camera, self._memory if video else None)
+            det, refused = self.find(ctx.frame.image, ctx.calib.camera, self._memory if video else None)
         h = det.xyxy[:, 3] - det.xyxy[:, 1]
         det = det[(h >= c.min_height) & (c.keep_other | (det.cls != "other"))]
         if self._files is None and c.carry and not ctx.frame.still:
             memory = self._memory if ctx.previous is not None else None
             images = (grey(ctx.previous.image), grey(ctx.frame.image)) if memory else (None, None)
             det, self._memory = carry(*images, det, memory, c.carry, c.carry_after, c.carry_decay)
-            self._memory["refused"] = self._refused
-        self._refused = {}
+            self._memory["refused"] = refused
         scene = to_scene(det, k.width, k.height)
         stops = det[det.cls == "stop_sign"]
         ctx.provide("coco_signs", stops)

@@ -6,7 +6,7 @@ import pytest
 
 from twin.errors import InputError
 from twin.objects import Objects, box_iou
-from twin.stages.detect import (BoxFiles, Detect, DetectConfig, confirm_people, crop_around, drop_vehicle_parts,
+from twin.stages.detect import (BoxFiles, Detect, DetectConfig, confirm_unsure, crop_around, drop_vehicle_parts,
                                 frame_key, to_scene)
 from twin.stages.detectors.yolo import decode, letterbox, parse_names
 
@@ -170,11 +170,11 @@ def _scene():
     ([[100, 10, 120, 60]], [21, 11, 41, 61], 0.4, False, 1),  # a person elsewhere confirms nothing
     ([], [21, 11, 41, 61], 0.8, True, 0),  # sure: not checked
 ])
-def test_confirm_people(people, box, score, kept, checked):
+def test_confirm_unsure_people(people, box, score, kept, checked):
     img = _scene()
     second = FakeSecond(img, people)
     det = Objects.create(np.array([box, [200, 50, 300, 150]], np.float64), np.array([score, 0.5]), ["person", "car"])
-    out = confirm_people(det, img, second, below=0.6)
+    out = confirm_unsure(det, img, second, below=0.6)
     assert out.cls.tolist() == (["person", "car"] if kept else ["car"])  # cars are never checked
     assert second.calls == checked
 
@@ -186,11 +186,11 @@ def test_confirm_vehicles_and_skip_the_known():
     second = FakeSecond(img, [])  # sees no vehicle anywhere
     det = Objects.create(np.array([[21, 11, 41, 61], [200, 50, 300, 150], [300, 50, 380, 120]], np.float64),
                          np.array([0.4, 0.5, 0.7]), ["person", "truck", "car"])
-    out = confirm_people(det, img, second, below=0.6, family=VEHICLES)
+    out = confirm_unsure(det, img, second, below=0.6, family=VEHICLES)
     assert out.cls.tolist() == ["person", "car"] and second.calls == 1  # the unsure truck goes, the sure car stays
-    out = confirm_people(det, img, second, below=0.6, family=VEHICLES, known=np.array([False, True, False]))
+    out = confirm_unsure(det, img, second, below=0.6, family=VEHICLES, known=np.array([False, True, False]))
     assert len(out) == 3 and second.calls == 1  # a box continuing last frame's kept object: already checked
-    out = confirm_people(det, img, second, below=0.6, family=VEHICLES, refused=np.array([False, True, False]))
+    out = confirm_unsure(det, img, second, below=0.6, family=VEHICLES, refused=np.array([False, True, False]))
     assert out.cls.tolist() == ["person", "car"] and second.calls == 1  # refused a moment ago: gone, unchecked
 
 
@@ -209,9 +209,9 @@ def test_second_network_drops_a_sign_taken_for_a_person_and_keeps_pedestrians():
     walker = cv2.imread(str(data_path("kitti-object", "training", "image_2", "000000.png")))
     stage = Detect(DetectConfig())
     det = Objects.create(np.array([[17.0, 160.2, 33.3, 205.5]]), np.array([0.385]), ["person"])
-    assert len(confirm_people(det, sign, stage._second_opinion)) == 0
+    assert len(confirm_unsure(det, sign, stage._second_opinion)) == 0
     det = Objects.create(np.array([[712.4, 143.0, 810.7, 307.9]]), np.array([0.4]), ["person"])
-    assert len(confirm_people(det, walker, stage._second_opinion)) == 1
+    assert len(confirm_unsure(det, walker, stage._second_opinion)) == 1
 
 
 def test_centernet_checks_its_model(tmp_path):

@@ -4,7 +4,7 @@ The bundled NanoDet reads tail lights, headrests, fire hydrants and signs on pos
 people at scores (0.35-0.55) where it also finds real, small ones. A differently built
 and trained network errs elsewhere: CenterNet, run on a crop around such a box, confirms
 the real people and finds nothing in the parts and props (see
-:func:`stages.detect.confirm_people`).
+:func:`stages.detect.confirm_unsure`).
 
 Convention: boxes ``(x1, y1, x2, y2)`` in the pixels of the image given; scores in
 [0, 1]; class ids index the 80 COCO names of the provenance JSON.
