@@ -174,11 +174,11 @@ def confirm_unsure(det: Objects, image: np.ndarray, second, below: float = 0.6, 
                    known: np.ndarray | None = None, refused: np.ndarray | None = None) -> Objects:
     """Without the people (or other ``family`` members) that a second detector does not
     see. Each box of the family scored under ``below`` is looked at again in a crop around
-    it (:func:`crop_around`), where it fills about a third of the second network's input;
-    it stays when ``second(crop)`` (``boxes`` in crop pixels, ``scores``, class names)
-    holds one of the family of score ``min_score`` or more overlapping it by IoU
-    ``min_iou``. At most ``max_checks`` boxes a frame are checked, the least confident
-    first; the others stay, and so do the ``known`` ones (``(N,)`` bool: in a video, those
+    it (:func:`crop_around`), where it fills about a third of the crop; it stays when the
+    answer of ``second(crops)`` (per crop: ``boxes`` in crop pixels, ``scores``, class
+    names) for its crop holds one of the family of score ``min_score`` or more overlapping
+    it by IoU ``min_iou``. At most ``max_checks`` boxes a frame are checked, the least
+    confident first; the others stay, and so do the ``known`` ones (``(N,)`` bool: in a video, those
     continuing an object kept in the last frame, already checked). The ``refused`` ones
     (``(N,)`` bool: continuing a box refused a moment ago) go without a check.
 
@@ -190,9 +190,10 @@ def confirm_unsure(det: Objects, image: np.ndarray, second, below: float = 0.6, 
               and (known is None or not known[i])]
     drop = {int(i) for i in unsure if refused is not None and refused[i]}
     unsure = [i for i in unsure if i not in drop]
-    for i in unsure[:max_checks]:
-        crop, x0, y0 = crop_around(image, det.xyxy[i])
-        boxes, scores, classes = second(crop)
+    chosen = unsure[:max_checks]
+    crops = [crop_around(image, det.xyxy[i]) for i in chosen]
+    answers = second([c for c, _, _ in crops]) if chosen else []
+    for i, (_, x0, y0), (boxes, scores, classes) in zip(chosen, crops, answers):
         ok = (np.array([c in family for c in classes], bool) & (np.asarray(scores) >= min_score))
         if not ok.any() or box_iou(det.xyxy[i:i + 1], np.asarray(boxes)[ok] + [x0, y0, x0, y0]).max() < min_iou:
             drop.add(int(i))
@@ -330,8 +331,9 @@ class Detect(Stage):
                 raise InputError(str(e)) from None
         return self._net
 
-    def _second_opinion(self, crop: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[str]]:
-        """CenterNet's detections in a crop (loaded on first use), twin class names."""
+    def _second_opinion(self, crops: list[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray, list[str]]]:
+        """CenterNet's detections in each crop (loaded on first use; four crops a run),
+        with twin class names."""
         if self._second is None:
             from .detectors.centernet import CenterNet
 
@@ -339,8 +341,9 @@ class Detect(Stage):
                 self._second = CenterNet()
             except (FileNotFoundError, ValueError) as e:
                 raise InputError(str(e)) from None
-        boxes, scores, ids = self._second.detect(crop)
-        return boxes, scores, [COCO_TO_TWIN.get(self._second.class_names[i], "other") for i in ids.tolist()]
+        names = self._second.class_names
+        return [(boxes, scores, [COCO_TO_TWIN.get(names[i], "other") for i in ids.tolist()])
+                for boxes, scores, ids in self._second.detect_many(crops)]
 
     def detect(self, image: np.ndarray, camera: Camera | None = None) -> Objects:
         """The network's objects in ``image`` of a still (see :meth:`find`)."""

@@ -150,7 +150,10 @@ class FakeSecond:
     def __init__(self, image, people):
         self.image, self.people, self.calls = image, np.asarray(people, np.float64).reshape(-1, 4), 0
 
-    def __call__(self, crop):
+    def __call__(self, crops):
+        return [self.one(c) for c in crops]
+
+    def one(self, crop):
         self.calls += 1
         # the crop's top-left in the image: where the crop's marker pixel sits
         ys, xs = np.nonzero(np.all(crop == self.image[0, 0], axis=2))
@@ -282,3 +285,23 @@ def test_the_road_vouches_for_unsure_objects_of_the_right_size():
              [700, v20 - 54, 780, v20]]  # a sign is no road object
     det = Objects.create(np.array(boxes), [0.3] * 4, ["car", "car", "person", "sign"])
     assert road_agrees(det, cam, 1.3, 40.0).tolist() == [True, False, False, False]
+
+
+def test_centernet_reads_four_crops_in_one_mosaic_as_it_reads_each():
+    """The second network's answer for a crop in a 2x2 mosaic lands in that crop's pixels."""
+    from twin.stages.detectors.centernet import CenterNet
+
+    img = cv2.imread(str(data_path("kitti-object", "training", "image_2", "000015.png")))
+    if img is None:
+        pytest.skip("../shared/data/kitti-object not available")
+    net = CenterNet()
+    crops = [img[100:340, x:x + 240] for x in (0, 300, 600, 900)]
+    found = 0
+    for (b1, s1, c1), (b4, s4, c4) in zip([net.detect(c) for c in crops], net.detect_many(crops)):
+        strong = s1 >= 0.5
+        for box, cls in zip(b1[strong], c1[strong]):  # each confident find of a crop alone is found in the mosaic
+            same = c4 == cls
+            assert same.any() and box_iou(box[None], b4[same]).max() >= 0.5
+            found += 1
+    assert found >= 2  # the crops hold cars
+    assert len(net.detect_many(crops[:1])) == 1

@@ -47,3 +47,31 @@ class CenterNet:
         det = det[det[:, 4] >= score_threshold]
         boxes = det[:, :4].astype(np.float64) * np.array([w, h, w, h]) / self.size
         return boxes, det[:, 4].astype(np.float64), det[:, 5].astype(np.int64)
+
+    def detect_many(self, images: list[np.ndarray], score_threshold: float = 0.1) -> list[tuple]:
+        """:meth:`detect` of each image, four at a time: each resized to a quarter of the
+        input (a 2x2 mosaic), so four crops cost one run; a detection belongs to the tile
+        its centre lies in. For crops around one object (a third of the crop), whose
+        object still spans about 85 px of the input."""
+        if len(images) == 1:
+            return [self.detect(images[0], score_threshold)]
+        half = self.size // 2
+        out = []
+        for start in range(0, len(images), 4):
+            group = images[start:start + 4]
+            mosaic = np.zeros((self.size, self.size, 3), np.uint8)
+            for k, im in enumerate(group):
+                if im.ndim != 3 or im.shape[2] != 3:
+                    raise ValueError(f"expected an HxWx3 BGR image, got shape {im.shape}")
+                y, x = (k // 2) * half, (k % 2) * half
+                mosaic[y:y + half, x:x + half] = cv2.resize(im, (half, half), interpolation=cv2.INTER_LINEAR)
+            boxes, scores, ids = self.detect(mosaic, score_threshold)  # in mosaic pixels
+            cx, cy = (boxes[:, 0] + boxes[:, 2]) / 2, (boxes[:, 1] + boxes[:, 3]) / 2
+            tile = (cy // half).astype(int).clip(0, 1) * 2 + (cx // half).astype(int).clip(0, 1)
+            for k, im in enumerate(group):
+                h, w = im.shape[:2]
+                mine = tile == k
+                origin = np.array([(k % 2) * half, (k // 2) * half] * 2, np.float64)
+                b = (boxes[mine] - origin).clip(0, half) * np.array([w, h, w, h]) / half
+                out.append((b, scores[mine], ids[mine]))
+        return out
