@@ -145,9 +145,11 @@ def drop_vehicle_doubles(det: Objects, share: float = 0.8, foot: float = 0.2, un
     b, sc = det.xyxy[veh], det.score[veh]
     h = b[:, 3] - b[:, 1]
     same_foot = np.abs(b[:, None, 3] - b[None, :, 3]) <= foot * h[None, :]
-    double = (box_containment(b, b) >= share) & same_foot & (sc[None, :] > sc[:, None])
+    inside = box_containment(b, b) >= share  # [i, j]: box i lies in box j
+    better = sc[None, :] > sc[:, None]  # [i, j]: box j scores higher
+    double = inside & same_foot & better
     if union > 0:
-        holds = (box_containment(b, b).T >= share) & same_foot.T & (sc[None, :] > sc[:, None])
+        holds = inside.T & same_foot.T & better
         double |= holds & (h[:, None] >= union * h[None, :])
     keep = np.ones(len(det), bool)
     keep[veh[double.any(axis=1)]] = False
