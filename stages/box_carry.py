@@ -16,8 +16,9 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from twin.flowfield import tracked_both_ways
 from twin.objects import Objects, box_iou
-from twin.vocab import ROAD_CLASSES, VEHICLES
+from twin.vocab import ROAD_CLASSES, same_kind
 
 
 def box_motion(prev: np.ndarray, cur: np.ndarray, box: np.ndarray, max_corners: int = 40, win: int = 15,
@@ -48,12 +49,10 @@ def box_motion(prev: np.ndarray, cur: np.ndarray, box: np.ndarray, max_corners: 
     p0 = (p.reshape(-1, 2) + np.float32([a, b]) - lo.astype(np.float32)).reshape(-1, 1, 2)
     lk = dict(winSize=(win, win), maxLevel=levels,
               criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03))
-    p1, st, _ = cv2.calcOpticalFlowPyrLK(pa, pb, p0, None, **lk)
-    back, st2, _ = cv2.calcOpticalFlowPyrLK(pb, pa, p1, None, **lk)
-    ok = (st.ravel() == 1) & (st2.ravel() == 1) & (np.linalg.norm((back - p0).reshape(-1, 2), axis=1) < fb_max)
+    p1, ok = tracked_both_ways(pa, pb, p0, lk, fb_max)
     if ok.sum() < min_points:
         return None
-    src, dst = p0.reshape(-1, 2)[ok], p1.reshape(-1, 2)[ok]
+    src, dst = p0.reshape(-1, 2)[ok], p1[ok].astype(np.float32)
     M, inliers = cv2.estimateAffinePartial2D(src, dst, method=cv2.RANSAC, ransacReprojThreshold=1.5)
     if M is None or inliers is None or inliers.sum() < max(min_points, min_share * len(p)):
         return None
@@ -79,11 +78,6 @@ def carry_box(prev: np.ndarray, cur: np.ndarray, box: np.ndarray, max_scale: flo
     moved = M[:, :2] @ np.array([(x1 + x2) / 2, (y1 + y2) / 2]) + M[:, 2]
     half = np.array([x2 - x1, y2 - y1]) * scale / 2
     return np.array([moved[0] - half[0], moved[1] - half[1], moved[0] + half[0], moved[1] + half[1]])
-
-
-def same_kind(a: str, b: str) -> bool:
-    """Whether two detector classes may be one object seen twice (vehicle kinds swap)."""
-    return a == b or (a in VEHICLES and b in VEHICLES)
 
 
 def follow(prev_boxes: np.ndarray, prev_cls: list[str], boxes: np.ndarray, cls: list[str],

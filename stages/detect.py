@@ -379,15 +379,20 @@ class Detect(Stage):
                        det.xyxy, det.cls.tolist(), min_iou=0.5)
             age = np.array([gone["age"][k] + 1 if k >= 0 else 0 for k in j], int)
             cached = (j >= 0) & (age < c.recheck)
-            by_key = dict(zip(det.key.tolist(), range(len(det))))
+            row = dict(zip(det.key.tolist(), range(len(det))))
+
+            def refused_of(d: Objects) -> np.ndarray:  # the cached refusals of the rows still in d
+                return cached[[row[k] for k in d.key.tolist()]]
+
             if c.confirm_people:
                 det = confirm_unsure(det, image, self._second_opinion, c.confirm_below, known=continues(det, memory),
-                                     refused=cached[[by_key[k] for k in det.key.tolist()]])
+                                     refused=refused_of(det))
             if c.confirm_vehicles_below:
                 det = confirm_unsure(det, image, self._second_opinion, c.confirm_vehicles_below,
                                      max_checks=c.confirm_vehicles_max, family=VEHICLES, known=continues(det, memory),
-                                     refused=cached[[by_key[k] for k in det.key.tolist()]])
-            out = [i for i, k in enumerate(before.key.tolist()) if k not in set(det.key.tolist())]
+                                     refused=refused_of(det))
+            kept = set(det.key.tolist())
+            out = [i for i, k in enumerate(before.key.tolist()) if k not in kept]
             refused = {"xyxy": before.xyxy[out].round(2).tolist(), "cls": [before.cls[i] for i in out],
                        "age": [int(age[i]) if cached[i] else 0 for i in out]}
         return det, refused

@@ -39,7 +39,7 @@ from twin.errors import InputError
 from twin.geometry import Camera, box_mask
 from twin.stage import Context, FrameInput, Stage, StageConfig, option
 
-from twin.flowfield import EgoMotion, grey, sample_flow
+from twin.flowfield import EgoMotion, grey, sample_flow, tracked_both_ways
 from twin.products import GroundPlane
 
 from .road_align import RoadView, road_distance
@@ -282,17 +282,6 @@ def match_road(prev: np.ndarray, cur: np.ndarray, pts: np.ndarray, prior: np.nda
     lk = dict(winSize=(15, 15), maxLevel=levels, criteria=ROAD_LK_CRITERIA)
     p1, ok = tracked_both_ways(cur[v0:v1], warped, p0, lk, 0.5)
     return _apply(prior @ shift, p1), ok
-
-
-def tracked_both_ways(a: np.ndarray, b: np.ndarray, p0: np.ndarray, lk: dict,
-                      max_error: float) -> tuple[np.ndarray, np.ndarray]:
-    """Lucas-Kanade (options ``lk``) of points ``p0 (N, 1, 2)`` float32 of ``a`` into ``b``:
-    the points ``(N, 2)`` and which of them are found, and found back from ``b`` within
-    ``max_error`` px of where they started (the forward-backward check)."""
-    p1, st, _ = cv2.calcOpticalFlowPyrLK(a, b, p0, None, **lk)
-    back, st2, _ = cv2.calcOpticalFlowPyrLK(b, a, p1, None, **lk)
-    ok = (st.ravel() == 1) & (st2.ravel() == 1) & (np.linalg.norm((back - p0).reshape(-1, 2), axis=1) < max_error)
-    return p1.reshape(-1, 2).astype(np.float64), ok
 
 
 def _conditioner(p: np.ndarray) -> np.ndarray:

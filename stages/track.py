@@ -21,7 +21,7 @@ from scipy.optimize import linear_sum_assignment
 from twin.lifting import measurement_cov
 from twin.objects import box_array, box_iou, rows
 from twin.stage import Context, Stage, StageConfig, option
-from twin.vocab import VEHICLES
+from twin.vocab import same_kind
 
 from .draw import bev_view, draw_boxes
 
@@ -89,10 +89,6 @@ def update(t: TrackState, z: np.ndarray, Rz: np.ndarray) -> None:
     t.P = (np.eye(4) - K @ H) @ t.P
 
 
-def compatible(a: str, b: str) -> bool:
-    return a == b or (a in VEHICLES and b in VEHICLES)
-
-
 def match(tracks: list[TrackState], idx_t: list[int], dets: list[dict], idx_d: list[int],
           cfg: TrackConfig) -> list[tuple[int, int]]:
     """Optimal assignment of detections ``idx_d`` to tracks ``idx_t``."""
@@ -106,7 +102,7 @@ def match(tracks: list[TrackState], idx_t: list[int], dets: list[dict], idx_d: l
         t = tracks[i]
         for b, j in enumerate(idx_d):
             d = dets[j]
-            if not compatible(t.cls, d["cls"]):
+            if not same_kind(t.cls, d["cls"]):
                 continue
             S = t.P[:2, :2] + d["_R"]
             r = d["_xy"] - t.x[:2]

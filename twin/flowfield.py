@@ -24,6 +24,17 @@ def grey(image: np.ndarray) -> np.ndarray:
     return image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
 
 
+def tracked_both_ways(a: np.ndarray, b: np.ndarray, p0: np.ndarray, lk: dict,
+                      max_error: float) -> tuple[np.ndarray, np.ndarray]:
+    """Lucas-Kanade (options ``lk``) of points ``p0 (N, 1, 2)`` float32 of ``a`` into ``b``:
+    the points ``(N, 2)`` and which of them are found, and found back from ``b`` within
+    ``max_error`` px of where they started (the forward-backward check)."""
+    p1, st, _ = cv2.calcOpticalFlowPyrLK(a, b, p0, None, **lk)
+    back, st2, _ = cv2.calcOpticalFlowPyrLK(b, a, p1, None, **lk)
+    ok = (st.ravel() == 1) & (st2.ravel() == 1) & (np.linalg.norm((back - p0).reshape(-1, 2), axis=1) < max_error)
+    return p1.reshape(-1, 2).astype(np.float64), ok
+
+
 def upsample(flow: np.ndarray, width: int, height: int) -> np.ndarray:
     if flow.shape[:2] == (height, width):
         return flow

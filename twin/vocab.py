@@ -25,6 +25,12 @@ PART_PRONE: frozenset[str] = frozenset({"person", "bicycle", "motorcycle"})
 #: objects standing on the road (lifted by their box bottom)
 ROAD_CLASSES: tuple[str, ...] = ("car", "truck", "bus", "motorcycle", "bicycle", "person")
 
+
+def same_kind(a: str, b: str) -> bool:
+    """Whether two detector classes may be one object seen twice (vehicle kinds swap)."""
+    return a == b or (a in VEHICLES and b in VEHICLES)
+
+
 # ----------------------------------------------------------------------------- priors
 
 #: length, width, height (m): KITTI class means where KITTI has the class

@@ -71,6 +71,13 @@ def bbox(box: Box2D) -> dict:
             "val": [(box.x1 + box.x2) / 2, (box.y1 + box.y2) / 2, box.x2 - box.x1, box.y2 - box.y1]}
 
 
+def placed(position, box: Box2D | None) -> dict[str, list[dict]]:
+    """The ego-frame position and the image box of a sign or light, each where known."""
+    return {"point3d": [{"name": "position", "coordinate_system": "ego", "val": list(position)}]
+            if position is not None else [],
+            "bbox": [bbox(box)] if box is not None else []}
+
+
 @dataclass
 class Element:
     uid: int
@@ -103,12 +110,16 @@ class Document:
                 e.pointers.setdefault(d["name"], (kind, set()))[1].add(index)
         into[str(e.uid)] = {"object_data": {k: v for k, v in data.items() if v}}
 
+    def _tracked(self, kind: str, track_id: int | None, index: int, n: int, label: str, type_: str) -> Element:
+        """The element of the ``n``-th item of a frame: one per track, an untracked item its own."""
+        key = (kind, track_id) if track_id is not None else (kind, None, index, n)
+        return self._element(key, f"{label} {track_id if track_id is not None else '?'}", type_)
+
     def add(self, frame: Frame) -> None:
         i = frame.index
         objects: dict[str, dict] = {}
         for n, o in enumerate(frame.objects):
-            key = ("object", o.track_id) if o.track_id is not None else ("object", None, i, n)
-            e = self._element(key, f"{o.cls} {o.track_id if o.track_id is not None else '?'}", o.cls)
+            e = self._tracked("object", o.track_id, i, n, o.cls, o.cls)
             d: dict[str, list[dict]] = {"cuboid": [], "point3d": [], "bbox": [], "vec": [], "num": [], "text": [],
                                         "boolean": [{"name": "truncated", "val": o.truncated}]}
             if o.center is not None and o.size is not None and o.yaw is not None:
@@ -136,26 +147,20 @@ class Document:
                  "vec": [{"name": "coeffs", "val": list(lane.coeffs)}] if lane.coeffs is not None else []}
             self._data(e, i, d, objects)
         for n, s in enumerate(frame.signs):
-            key = ("sign", s.track_id) if s.track_id is not None else ("sign", None, i, n)
-            e = self._element(key, f"sign {s.track_id if s.track_id is not None else '?'}", "traffic_sign")
-            d = {"point3d": [{"name": "position", "coordinate_system": "ego", "val": list(s.position)}]
-                 if s.position is not None else [],
-                 "bbox": [bbox(s.box)] if s.box is not None else [],
-                 "text": [{"name": "kind", "val": s.kind}, {"name": "unit", "val": s.unit}]
-                 + ([{"name": "text", "val": s.text}] if s.text else []),
-                 "num": [{"name": "score", "val": s.score}]
-                 + ([{"name": "value", "val": s.value}] if s.value is not None else [])}
+            e = self._tracked("sign", s.track_id, i, n, "sign", "traffic_sign")
+            d = placed(s.position, s.box) | {
+                "text": [{"name": "kind", "val": s.kind}, {"name": "unit", "val": s.unit}]
+                + ([{"name": "text", "val": s.text}] if s.text else []),
+                "num": [{"name": "score", "val": s.score}]
+                + ([{"name": "value", "val": s.value}] if s.value is not None else [])}
             self._data(e, i, d, objects)
         for n, t in enumerate(frame.traffic_lights):
-            key = ("light", t.track_id) if t.track_id is not None else ("light", None, i, n)
-            e = self._element(key, f"traffic light {t.track_id if t.track_id is not None else '?'}", "traffic_light")
-            d = {"point3d": [{"name": "position", "coordinate_system": "ego", "val": list(t.position)}]
-                 if t.position is not None else [],
-                 "bbox": [bbox(t.box)] if t.box is not None else [],
-                 "text": [{"name": k, "val": v} for k, v in
-                          (("state", t.state), ("arrow", t.arrow), ("facing", t.facing))],
-                 "boolean": [{"name": "flashing", "val": t.flashing}],
-                 "num": [{"name": "score", "val": t.score}]}
+            e = self._tracked("light", t.track_id, i, n, "traffic light", "traffic_light")
+            d = placed(t.position, t.box) | {
+                "text": [{"name": k, "val": v} for k, v in
+                         (("state", t.state), ("arrow", t.arrow), ("facing", t.facing))],
+                "boolean": [{"name": "flashing", "val": t.flashing}],
+                "num": [{"name": "score", "val": t.score}]}
             self._data(e, i, d, objects)
 
         props: dict = {"timestamp": frame.timestamp, "ego": frame.ego.model_dump(mode="json")}
