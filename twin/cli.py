@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 from . import __version__
+from .batch import DEFAULT_CHUNK
 from .errors import InputError
 from .runner import StageError
 from .units import DEFAULT_UNITS, SPEED_UNITS
@@ -79,25 +80,60 @@ def build_stages(names: str | None, sets: list[str]):
     return stages
 
 
-def cmd_run(args: argparse.Namespace) -> int:
-    from .runner import Runner
-    from .sources import open_source
+def _job(args: argparse.Namespace, source: str, out: str):
+    from .batch import Job
 
+    return Job(source=source, out=out, calib=args.calib, kind=args.kind, fps=args.fps, ego=args.ego,
+               stills=args.stills, stages=args.stages, sets=tuple(args.set), debug=args.debug, force=args.force,
+               realtime=getattr(args, "realtime", False))
+
+
+def cmd_run(args: argparse.Namespace) -> int:
     if args.limit is not None and args.limit < 1:
         raise InputError(f"--limit must be at least 1, got {args.limit}")
-    source = open_source(args.source, args.calib, args.kind, fps=args.fps)
-    source.choose_ego(args.ego)
-    if args.stills:
-        if args.fps is not None:
-            raise InputError("--stills and --fps do not go together: unrelated pictures have no frame rate")
-        source.as_stills()
-    stages = build_stages(args.stages, args.set)
-    summary = Runner(source, args.out, stages, debug=args.debug, force=args.force).run(
-        progress=not args.quiet, limit=args.limit)
-    _print_summary(summary)
-    if source.timing == "assumed":  # said once, after the run: an error stays the one line on stderr
-        print(f"twin: warning: {source.path} has no frame times: the run assumed {source.fps:g} fps "
-              "(pass --fps to set the rate; run.json records it)", file=sys.stderr)
+    runner = _job(args, args.source, args.out).runner()
+    source = runner.source
+    live = None
+    if args.view:
+        from .viewer.live import live_viewer
+
+        live = live_viewer(args.view, runner.out, host=args.host, port=args.port)
+    try:
+        summary = runner.run(progress=not args.quiet, limit=args.limit,
+                             on_frame=live.add if live is not None else None)
+        _print_summary(summary)
+        if args.realtime:
+            print(f"  kept {summary.computed} of {summary.frames} frames at the source's rate, "
+                  f"dropped {summary.dropped}")
+        if source.timing == "assumed":  # said once, after the run: an error stays the one line on stderr
+            print(f"twin: warning: {source.path} has no frame times: the run assumed {source.fps:g} fps "
+                  "(pass --fps to set the rate; run.json records it)", file=sys.stderr)
+        if live is not None:
+            live.wait()  # the viewer stays up until Ctrl-C
+    finally:
+        if live is not None:
+            live.close()
+    return 0
+
+
+def cmd_batch(args: argparse.Namespace) -> int:
+    from . import batch
+
+    seqs = batch.plan(args.sources, args.out, **{k: v for k, v in vars(_job(args, "", "")).items()
+                                                 if k not in ("source", "out", "realtime")})
+    skipped = [s.name for s in seqs if s.status == "skipped"]
+    if skipped:
+        print(f"skipping {len(skipped)} finished: {', '.join(skipped)}")
+    batch.run_batch(seqs, chunk=args.chunk, address=args.address, cpus=args.cpus, retries=args.retries,
+                    progress=not args.quiet)
+    doc = batch.summary(seqs)
+    Path(args.out).mkdir(parents=True, exist_ok=True)
+    path = batch.write_summary(doc, Path(args.out))
+    print(batch.table(doc))
+    print(f"summary: {path}")
+    if doc["failed"]:
+        raise StageError(f"{doc['failed']} of {len(seqs)} sequences failed: " + "; ".join(
+            f"{r['name']}: {r['error']}" for r in doc["sequences"] if r["status"] == "failed"))
     return 0
 
 
@@ -217,6 +253,26 @@ def cmd_schema(args: argparse.Namespace) -> int:
     return 0
 
 
+def _source_options(r: argparse.ArgumentParser) -> None:
+    """The options of ``twin run`` and ``twin batch`` that open sources and build stages."""
+    r.add_argument("--calib", help="calibration file (twin YAML/JSON or KITTI .txt); needed where the layout has none")
+    r.add_argument("--kind", help="source kind instead of auto-detection: video, images, stereo, synthetic, "
+                                  "kitti-raw, kitti-tracking, kitti-odometry, kitti-object")
+    r.add_argument("--stages", help="comma-separated stages (default: all); required stages are added")
+    r.add_argument("--set", action="append", default=[], metavar="STAGE.OPTION=VALUE", help="stage option")
+    r.add_argument("--debug", action="store_true", help="write per-stage debug images")
+    r.add_argument("--fps", type=float, help="frame rate of the source, for image folders without frame times "
+                                             "(overrides any timing the source has)")
+    r.add_argument("--stills", action="store_true",
+                   help="the frames are unrelated pictures, not a video: no tracks, speeds or motion across them "
+                        "(gaps in a folder's numbering and scene cuts in the images are found without it)")
+    r.add_argument("--ego", choices=("images", "gps", "poses", "synthetic"), default="images",
+                   help="where the ego motion comes from: estimated from the images by the ego stage (default; "
+                        "stereo odometry with a right camera, else the road's motion), or the source's own GPS "
+                        "(KITTI raw/tracking oxts), poses (KITTI odometry) or synthetic truth")
+    r.add_argument("--force", action="store_true", help="replace a run made with another configuration")
+
+
 def parser() -> argparse.ArgumentParser:
     fmt = argparse.RawDescriptionHelpFormatter
     p = argparse.ArgumentParser(
@@ -242,25 +298,36 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument("source", help="video file, image folder, stereo folder (left/ right/), KITTI raw/tracking/"
                                   "odometry/object folder, or a 'twin synth' folder")
     r.add_argument("--out", required=True, help="run folder to write (resumed if it holds the same run)")
-    r.add_argument("--calib", help="calibration file (twin YAML/JSON or KITTI .txt); needed where the layout has none")
-    r.add_argument("--kind", help="source kind instead of auto-detection: video, images, stereo, synthetic, "
-                                  "kitti-raw, kitti-tracking, kitti-odometry, kitti-object")
-    r.add_argument("--stages", help="comma-separated stages (default: all); required stages are added")
-    r.add_argument("--set", action="append", default=[], metavar="STAGE.OPTION=VALUE", help="stage option")
-    r.add_argument("--debug", action="store_true", help="write per-stage debug images")
+    _source_options(r)
     r.add_argument("--limit", type=int, help="process only the first N frames")
-    r.add_argument("--fps", type=float, help="frame rate of the source, for image folders without frame times "
-                                             "(overrides any timing the source has)")
-    r.add_argument("--stills", action="store_true",
-                   help="the frames are unrelated pictures, not a video: no tracks, speeds or motion across them "
-                        "(gaps in a folder's numbering and scene cuts in the images are found without it)")
-    r.add_argument("--ego", choices=("images", "gps", "poses", "synthetic"), default="images",
-                   help="where the ego motion comes from: estimated from the images by the ego stage (default; "
-                        "stereo odometry with a right camera, else the road's motion), or the source's own GPS "
-                        "(KITTI raw/tracking oxts), poses (KITTI odometry) or synthetic truth")
-    r.add_argument("--force", action="store_true", help="replace a run made with another configuration")
+    r.add_argument("--realtime", action="store_true",
+                   help="keep up with the source's own rate, as with a live camera: frames that come while one "
+                        "is made are dropped (and counted); such a run starts afresh")
+    r.add_argument("--view", choices=("rerun", "viser"),
+                   help="show each frame as soon as it is made: Rerun (native viewer with a display, else its web "
+                        "viewer) or Viser in the browser; served on after the run until Ctrl-C")
+    r.add_argument("--host", default="127.0.0.1", help="address the --view server listens on (default: %(default)s)")
+    r.add_argument("--port", type=int, help="port of the --view server (default: Viser 8080, Rerun web 9090)")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=cmd_run)
+
+    b = sub.add_parser("batch", help="run many sequences on Ray: one run folder per source, chunks in parallel",
+                       formatter_class=fmt,
+                       epilog="examples:\n  twin batch logs/drive1 logs/drive2 --out runs\n"
+                              "  twin batch logs/* --out runs --address ray://head:10001 --chunk 200\n"
+                              "A sequence whose run under --out is done with the same options is skipped; "
+                              "runs/batch.json holds the summary.")
+    b.add_argument("sources", nargs="+", help="sources as for 'twin run', each to --out/NAME (NAME: its folder's name)")
+    b.add_argument("--out", required=True, help="folder of the run folders")
+    _source_options(b)
+    b.add_argument("--chunk", type=int, default=DEFAULT_CHUNK,
+                   help="frames per task; a sequence's chunks run one after another, handing the trackers' "
+                        "state on (default: %(default)s)")
+    b.add_argument("--address", help="an existing Ray cluster (default: start a local one)")
+    b.add_argument("--cpus", type=int, help="CPUs of the local Ray (default: all)")
+    b.add_argument("--retries", type=int, default=3, help="retries of a task whose worker died (default: %(default)s)")
+    b.add_argument("--quiet", action="store_true", help="no progress bar")
+    b.set_defaults(func=cmd_batch)
 
     s = sub.add_parser("synth", help="render a synthetic stereo sequence with exact ground-truth scenes")
     s.add_argument("--out", required=True, help="output folder")

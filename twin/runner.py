@@ -121,17 +121,27 @@ class RunSummary:
     reused: int
     seconds: float
     timings: dict[str, dict]
+    dropped: int = 0  # frames skipped to keep up with the source (--realtime)
+    ms: dict[str, list[float]] = field(default_factory=dict)  # per-frame times by stage (what timings sums up)
+
+
+FrameHook = Callable[[int, Path], None]
+"""Called with a frame's index and file once it is on disk (live viewers)."""
 
 
 class Runner:
     def __init__(self, source: Source, out: str | Path, stages: list[Stage], *,
-                 debug: bool = False, force: bool = False) -> None:
+                 debug: bool = False, force: bool = False, realtime: bool = False) -> None:
         self.source = source
         self.out = Path(out)
         self.stages = order_stages(stages)
         self._product_owner = {name: s.name for name, s in providers(self.stages).items() if name in PRODUCTS}
         self.debug = debug
         self.force = force
+        # keep up with the source's own rate: take the newest frame the camera has given
+        # by now, dropping those in between (a live feed, not a log)
+        self.realtime = realtime
+        self._before: dict[int, int] = {}  # frame -> the frame processed before it, where not i-1 (realtime)
         self.timings = Timings()
         self._state_at: dict[str, int] = {}
         self._last: FrameInput | None = None
@@ -143,7 +153,7 @@ class Runner:
     def config(self) -> dict:
         return {"schema_version": SCHEMA_VERSION, "source": self.source.describe(),
                 "stages": [{"name": s.name, "config": s.config_dict()} for s in self.stages],
-                "debug": self.debug}
+                "debug": self.debug} | ({"realtime": True} if self.realtime else {})
 
     def _prepare(self) -> str:
         cfg = self.config()
@@ -157,6 +167,14 @@ class Runner:
                              "(and --force delete them); choose another folder")
         self.out.mkdir(parents=True, exist_ok=True)
         self._lock = RunLock(self.out)
+        if self.realtime and run_json.is_file():
+            # which frames a realtime run keeps depends on the host's speed: never resumed
+            if not self.force:
+                raise InputError(f"{self.out} holds a run; a --realtime run starts afresh: pass --force "
+                                 "to replace it or choose another --out")
+            run_json.unlink()
+            for sub in ("frames", "stages", "state", "inputs", "debug", "files", "images"):
+                shutil.rmtree(self.out / sub, ignore_errors=True)
         if run_json.is_file():
             try:
                 old = json.loads(run_json.read_text()).get("config_hash")
@@ -251,22 +269,32 @@ class Runner:
             raise InputError(f"{self._checkpoint(i)}: stage '{stage.name}' state does not fit ({e}); "
                              "delete the file to recompute") from None
 
+    def _previous(self, i: int) -> int:
+        """The frame processed before frame ``i``: i-1, but for frames dropped in between (realtime)."""
+        return self._before.get(i, i - 1)
+
+    def checkpoint(self, i: int) -> dict:
+        """The stateful stages' encoded state after frame ``i`` ({} where none): what a
+        run of the frames after ``i`` elsewhere starts from (see :meth:`run`'s ``handover``)."""
+        return self._load_checkpoint(i)
+
     def _ensure_state(self, stage: Stage, i: int) -> None:
-        """Bring a stateful stage's memory to "after frame i-1"."""
-        if self._state_at.get(stage.name) == i - 1:
+        """Bring a stateful stage's memory to "after the frame before i"."""
+        p = self._previous(i)
+        if self._state_at.get(stage.name) == p:
             return
         if i == 0:
             stage.load_state(None)
         else:
-            ck = self._load_checkpoint(i - 1)
+            ck = self._load_checkpoint(p)
             if stage.name in ck:
-                self._restore(stage, i - 1, ck[stage.name])
+                self._restore(stage, p, ck[stage.name])
             else:  # no checkpoint: replay the stage from the start
                 stage.load_state(None)
                 self._state_at[stage.name] = -1
                 for j in range(i):
                     self._process(j, advance={stage.name}, write=False)
-        self._state_at[stage.name] = i - 1
+        self._state_at[stage.name] = p
 
     def _debug_sink(self, pending: list[tuple[str, Any]]):
         """Debug images are only noted while the stage runs: they are drawn and written after
@@ -386,9 +414,10 @@ class Runner:
             raise StageError(f"cannot resume: fragment of stage '{missing[0]}' for frame {i} is missing")
         again = self._recompute(i, run)
         active = [s for s in self.stages if s.name in run | again]
+        p = self._previous(i)
         follows = i > 0 and any(s.needs_previous or s.stateful for s in active) and \
-            self.continuity.follows(self._frame(i - 1), f)
-        prev = self._frame(i - 1) if follows and any(s.needs_previous for s in active) else None
+            self.continuity.follows(self._frame(p), f)
+        prev = self._frame(p) if follows and any(s.needs_previous for s in active) else None
         image = f.image_path
         if write and image is None and f.load_image is not None:  # video: keep the frame for the viewers
             image = (Path("images") / f"{frame_name(i)}.jpg").as_posix()
@@ -438,24 +467,37 @@ class Runner:
         self._last = f
         return True
 
-    def run(self, progress: bool = True, limit: int | None = None) -> RunSummary:
+    def run(self, progress: bool = True, limit: int | None = None, *, start: int = 0,
+            handover: dict | None = None, on_frame: FrameHook | None = None) -> RunSummary:
+        """Make frames ``start`` to ``limit`` (default: all). A run of a later part of a
+        sequence elsewhere (``twin batch``'s chunks) starts from ``handover``, the
+        :meth:`checkpoint` of frame ``start - 1``, and gives the frames a run from the
+        start would. ``on_frame`` is called as each frame lands on disk."""
         try:
-            return self._run(progress, limit)
+            return self._run(progress, limit, start, handover, on_frame)
         finally:
             if self._lock is not None:
                 self._lock.release()
                 self._lock = None
 
-    def _run(self, progress: bool, limit: int | None) -> RunSummary:
+    def _run(self, progress: bool, limit: int | None, start: int, handover: dict | None,
+             on_frame: FrameHook | None) -> RunSummary:
         digest = self._prepare()
         n = len(self.source) if limit is None else min(limit, len(self.source))
+        if not 0 <= start < max(n, 1):
+            raise InputError(f"no frame {start} to start at: the run has frames 0-{n - 1}")
+        if handover and start > 0 and not self._checkpoint(start - 1).is_file():
+            atomic_write_text(self._checkpoint(start - 1), json.dumps(handover, separators=(",", ":")))
         self._forget_changed(len(self.source))
-        computed = reused = 0
+        computed = reused = dropped = 0
         t0 = time.perf_counter()
+        clock = RealtimeClock(self.source, start) if self.realtime else None
         # disable=None: tqdm stays silent when stderr is not a terminal (logs, CI)
-        bar = tqdm(total=n, unit="frame", disable=None if progress else True, desc=self.out.name, dynamic_ncols=True)
+        bar = tqdm(total=n - start, unit="frame", disable=None if progress else True, desc=self.out.name,
+                   dynamic_ncols=True)
+        i = start
         try:
-            for i in range(n):
+            while i < n:
                 self._stage_ms = self._debug_ms = 0.0
                 t_frame = time.perf_counter()
                 if self._process(i):
@@ -466,12 +508,53 @@ class Runner:
                         self.timings.add("debug", self._debug_ms)  # all stages' drawing of the frame
                 else:
                     reused += 1
-                bar.update(1)
+                if on_frame is not None:
+                    on_frame(i, self.out / "frames" / f"{frame_name(i)}.json")
+                step = 1 if clock is None else clock.next(i, n) - i
+                if step > 1:
+                    self._before[i + step] = i
+                    dropped += step - 1
+                    bar.set_postfix(dropped=dropped, refresh=False)
+                bar.update(step)
+                i += step
         finally:
             bar.close()
             seconds = time.perf_counter() - t0
             done = sum(1 for _ in (self.out / "frames").glob("*.json")) if (self.out / "frames").is_dir() else 0
-            self._write_run_json(digest, "done" if done >= len(self.source) else "incomplete",
-                                 {"frames_done": done, "computed": computed, "reused": reused,
-                                  "seconds": round(seconds, 3), "timings_ms": self.timings.summary()})
-        return RunSummary(self.out, n, computed, reused, seconds, self.timings.summary())
+            finished = done >= len(self.source) or (clock is not None and i >= n)
+            extra = {"frames_done": done, "computed": computed, "reused": reused,
+                     "seconds": round(seconds, 3), "timings_ms": self.timings.summary()}
+            if clock is not None:
+                extra["dropped"] = dropped
+            self._write_run_json(digest, "done" if finished else "incomplete", extra)
+        return RunSummary(self.out, n - start, computed, reused, seconds, self.timings.summary(), dropped,
+                          {k: list(v) for k, v in self.timings.ms.items()})
+
+
+class RealtimeClock:
+    """The source played at its own rate from the moment the run starts: frame ``j`` is
+    there once ``timestamp[j] - timestamp[start]`` seconds have passed."""
+
+    def __init__(self, source: Source, start: int) -> None:
+        self.source = source
+        self.t0 = time.perf_counter()
+        self.ts0 = self._time(start)
+
+    def _time(self, i: int) -> float:
+        ts = self.source.timestamps
+        return ts[i] if ts else i / self.source.fps
+
+    def next(self, i: int, n: int) -> int:
+        """The frame to make after frame ``i``: the newest one out by now, waiting for
+        frame ``i + 1`` when the run is ahead of the source; ``n`` at the end."""
+        if i + 1 >= n:
+            return n
+        due = self._time(i + 1) - self.ts0 - (time.perf_counter() - self.t0)
+        if due > 0:
+            time.sleep(due)
+            return i + 1
+        now = time.perf_counter() - self.t0 + self.ts0
+        j = i + 1
+        while j + 1 < n and self._time(j + 1) <= now:
+            j += 1
+        return j

@@ -114,8 +114,9 @@ class Continuity:
         return self._thumbs[f.index]
 
     def follows(self, prev: FrameInput, cur: FrameInput) -> bool:
-        """Whether ``cur`` continues ``prev``, the frame before it."""
-        if cur.index == 0 or cur.index in self.source.cuts:
+        """Whether ``cur`` continues ``prev``, the frame before it (or the last one kept
+        before it, where frames were dropped: no cut may lie in between)."""
+        if cur.index == 0 or any(k in self.source.cuts for k in range(prev.index + 1, cur.index + 1)):
             return False
         if prev.load_image is None or cur.load_image is None:
             return True
