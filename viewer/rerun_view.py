@@ -628,15 +628,18 @@ class _Output(threading.Thread):
         return "no output"
 
 
-def start_web_viewer(rrd: str | Path, *, host: str = "127.0.0.1", web_port: int = WEB_VIEWER_PORT,
+def start_web_viewer(rrd: str | Path | None, *, host: str = "127.0.0.1", web_port: int = WEB_VIEWER_PORT,
                      grpc_port: int = GRPC_PORT, timeout: float = 60.0) -> subprocess.Popen:
-    """Start ``rerun --serve-web`` on a recording (``host`` an IP address) and return once
-    both its ports listen; InputError (one line, the viewer stopped) if it ends first or
-    does not come up within ``timeout`` s."""
-    cmd = rerun_command() + ["--serve-web", str(rrd), "--bind", host, "--web-viewer-port", str(web_port),
-                             "--port", str(grpc_port)]
+    """Start ``rerun --serve-web`` on a recording, or (``rrd`` None) as the server a
+    logging SDK streams to (``host`` an IP address), and return once both its ports
+    listen; InputError (one line, the viewer stopped) if it ends first or does not come
+    up within ``timeout`` s. A streaming server runs in a session of its own: Ctrl-C
+    reaches only twin, which sends the last data before it stops the server."""
+    cmd = rerun_command() + ["--serve-web", *([str(rrd)] if rrd is not None else []), "--bind", host,
+                             "--web-viewer-port", str(web_port), "--port", str(grpc_port)]
     try:
-        proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+        proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                start_new_session=rrd is None)
     except OSError as e:
         raise InputError(f"cannot start the Rerun viewer {cmd[0]}: {e.strerror or e}") from None
     out = _Output(proc.stdout)
@@ -656,7 +659,7 @@ def start_web_viewer(rrd: str | Path, *, host: str = "127.0.0.1", web_port: int 
                                  f"within {timeout:.0f} s")
             time.sleep(0.1)
     except BaseException:
-        _stop(proc)
+        stop_viewer(proc)
         raise
 
 
@@ -664,7 +667,7 @@ class _PortTaken(InputError):
     """Another server took a port between its check and the viewer's start."""
 
 
-def _stop(proc: subprocess.Popen) -> None:
+def stop_viewer(proc: subprocess.Popen) -> None:
     if proc.poll() is None:
         proc.terminate()
         try:
@@ -685,7 +688,7 @@ def wait_web_viewer(proc: subprocess.Popen) -> subprocess.Popen:
         pass
     finally:
         signal.signal(signal.SIGTERM, previous)
-        _stop(proc)
+        stop_viewer(proc)
     return proc
 
 
@@ -698,11 +701,11 @@ def serve_web(rrd: str | Path, *, host: str = "127.0.0.1", web_port: int = WEB_V
     check_port(web_port, "web viewer port")
     check_port(grpc_port, "Rerun gRPC port")
     ip = bind_address(host)
-    proc = _start_on_free_ports(rrd, ip, web_port, grpc_port)
+    proc = start_on_free_ports(rrd, ip, web_port, grpc_port)
     return wait_web_viewer(proc) if wait else proc
 
 
-def _start_on_free_ports(rrd: str | Path, ip: str, web_port: int, grpc_port: int = GRPC_PORT,
+def start_on_free_ports(rrd: str | Path | None, ip: str, web_port: int, grpc_port: int = GRPC_PORT,
                          tries: int = 3) -> subprocess.Popen:
     """:func:`start_web_viewer` on ``web_port`` and ``grpc_port``, or free ones where
     they are busy (said on stderr), again when another server takes one meanwhile. The
@@ -773,7 +776,7 @@ def view(run_dir: str | Path, *, save: str | Path | None = None, serve: bool = F
         print(f"wrote {out}: {stats.frames} frames, {stats.bytes / 2**20:.1f} MiB "
               f"({stats.kib_per_frame:.1f} KiB/frame), {stats.ms_per_frame:.1f} ms/frame", flush=True)
         if serve:
-            proc = _start_on_free_ports(out, ip, port if port is not None else WEB_VIEWER_PORT)
+            proc = start_on_free_ports(out, ip, port if port is not None else WEB_VIEWER_PORT)
             print(f"serving the Rerun web viewer at {proc.url}  (Ctrl-C to stop)", flush=True)
             proc = wait_web_viewer(proc)
             return 0 if proc.returncode in (0, None, -15) else proc.returncode

@@ -32,7 +32,7 @@ from twin.units import DEFAULT_UNITS, check_units, speed_text
 from twin.vocab import MOTOR_VEHICLES, WARNING_EVENTS
 
 from .run_folder import (FOLLOW_EYE, LABEL_LIFT, LAMP_SLOTS, MESH_FOR_CLASS, MESH_FOR_SIGN, EgoPose, MeshLibrary,
-                         RunFolder, bind_address, check_port, ego_lane_surface, ego_poses, fixture_placement,
+                         Odometry, RunFolder, bind_address, check_port, ego_lane_surface, fixture_placement,
                          lamp_offsets, lamp_size, lamps_lit, lane_strips, lead_label, light_label, mat_to_quat_xyzw,
                          object_info, object_label, object_size, read_image, ribbon, road_surface, server_port,
                          sign_label, skeleton_segments, url_host, velocity_arrow, yaw_quat_wxyz)
@@ -102,7 +102,7 @@ class ViserTwin:
 
     def __init__(self, run: RunFolder | str | Path, *, host: str = "127.0.0.1", port: int = 8080,
                  frames_dir: str | None = None, meshes: MeshLibrary | None = None, verbose: bool = False,
-                 camera_image: bool = True, units: str = DEFAULT_UNITS) -> None:
+                 camera_image: bool = True, units: str = DEFAULT_UNITS, live: bool = False) -> None:
         import viser
 
         self.units = check_units(units)  # of the speeds in labels and panels
@@ -111,7 +111,8 @@ class ViserTwin:
         ip = bind_address(host)  # likewise for a host that does not resolve
         self.run = run if isinstance(run, RunFolder) else RunFolder(run, frames_dir)
         self.frames = list(self.run)
-        self.poses = ego_poses(self.frames)
+        self._odometry = Odometry()
+        self.poses = [self._odometry.step(f) for f in self.frames]
         self.meshes = meshes if meshes is not None else MeshLibrary()
         port = server_port(ip, port, "Viser port")  # a busy port: a free one, said so
         self.server = viser.ViserServer(host=ip, port=port, label="twin", verbose=verbose)
@@ -129,7 +130,7 @@ class ViserTwin:
         self._syncing = False
         try:
             self._build_scene()
-            self._build_gui(camera_image)
+            self._build_gui(camera_image, live)
             self.show(0)
         except BaseException:
             self.server.stop()
@@ -183,7 +184,7 @@ class ViserTwin:
         self.server.initial_camera.look_at = tuple(_ego_apply(ego0, FOLLOW_EYE[1]))
         self.server.initial_camera.fov = EYE_FOV
 
-    def _build_gui(self, camera_image: bool) -> None:
+    def _build_gui(self, camera_image: bool, live: bool) -> None:
         gui = self.server.gui
         n = len(self.frames)
         self.banner = gui.add_markdown("")  # the frame's warnings, above everything
@@ -193,6 +194,9 @@ class ViserTwin:
             self.speed = gui.add_slider("Speed", min=0.1, max=8.0, step=0.1, initial_value=1.0)
             self.loop = gui.add_checkbox("Loop", initial_value=True)
             self.follow = gui.add_checkbox("Follow ego", initial_value=True)
+            # a live run (twin run --view viser): the newest frame is shown as it comes,
+            # until the slider or Play takes over
+            self.newest = gui.add_checkbox("Newest frame", initial_value=live, visible=live)
         with gui.add_folder("Layers", expand_by_default=False):
             self.layers = {name: gui.add_checkbox(name, initial_value=name not in LAYERS_OFF and
                                                   (name != "camera image" or camera_image)) for name in LAYERS}
@@ -206,11 +210,13 @@ class ViserTwin:
 
         @self.play_button.on_click
         def _(_event) -> None:
+            self.newest.value = False
             self.set_playing(not self.playing)
 
         @self.slider.on_update
         def _(event) -> None:
             if event.client is not None and not self._syncing:  # moved in a browser, not by show()
+                self.newest.value = False
                 self.show(int(self.slider.value))
 
         for name, box in self.layers.items():
@@ -293,6 +299,16 @@ class ViserTwin:
         self.server.stop()
 
     # -- frames ------------------------------------------------------------------------
+    def append(self, frame) -> None:
+        """A frame made after the server started (a live run): on the slider, and shown
+        while "Newest frame" is on."""
+        with self._lock:
+            self.frames.append(frame)
+            self.poses.append(self._odometry.step(frame))
+            self.slider.max = len(self.frames) - 1
+            if self.newest.value:
+                self.show(len(self.frames) - 1)
+
     def show(self, i: int) -> None:
         """Move the scene to frame ``i``, sending only what changed since the last one."""
         i = int(np.clip(i, 0, len(self.frames) - 1))
