@@ -351,21 +351,36 @@ class Detect(Stage):
         """The network's objects in ``image`` of a still (see :meth:`find`)."""
         return self.find(image, camera)[0]
 
-    def find(self, image: np.ndarray, camera: Camera | None = None, memory: dict | None = None) -> tuple[Objects, dict]:
+    def _raw(self, image: np.ndarray, second: bool) -> Objects:
+        """The network's boxes in ``image``, down to the geometry's score where the road's
+        geometry vouches for unsure ones (``second``)."""
+        c = self.config
+        net = self._network()
+        boxes, scores, ids = net.detect(image, score_threshold=c.geometry_score if second else c.score_threshold,
+                                        iou=c.iou)
+        return Objects.create(boxes, scores, [COCO_TO_TWIN.get(net.class_names[i], "other") for i in ids.tolist()])
+
+    def prefetch(self, frame) -> Objects | None:
+        """The network's boxes, which need the image alone (the runner's second thread runs
+        the network on the next frame while this one is made)."""
+        if self._files is not None:
+            return None
+        return self._raw(frame.image, 0 < self.config.geometry_score < self.config.score_threshold)
+
+    def find(self, image: np.ndarray, camera: Camera | None = None, memory: dict | None = None,
+             raw: Objects | None = None) -> tuple[Objects, dict]:
         """The network's objects in ``image``, and the boxes the second network refused
         (``xyxy``, ``cls``, ``age``: frames since first refused). With the ``camera`` the road's geometry
         refuses impossible ones (:func:`road_geometry`) and vouches for unsure ones
         (:func:`road_agrees`, scored from ``geometry_score``); a second network checks
         unsure people and vehicles (:func:`confirm_unsure`), except those that continue
         an object of the last frame's ``memory`` (:func:`stages.box_carry.carry`); boxes
-        continuing one it refused in the last ``recheck`` frames go unchecked."""
+        continuing one it refused in the last ``recheck`` frames go unchecked. ``raw``:
+        the network's boxes when :meth:`prefetch` made them already (with a camera)."""
         c = self.config
         refused: dict = {}
-        net = self._network()
         second = camera is not None and 0 < c.geometry_score < c.score_threshold
-        boxes, scores, ids = net.detect(image, score_threshold=c.geometry_score if second else c.score_threshold,
-                                        iou=c.iou)
-        det = Objects.create(boxes, scores, [COCO_TO_TWIN.get(net.class_names[i], "other") for i in ids.tolist()])
+        det = raw if raw is not None else self._raw(image, second)
         if camera is not None:
             det = road_geometry(det, camera, c.height_ratio_min, c.height_ratio_max)
             if second:
@@ -411,7 +426,8 @@ class Detect(Stage):
             det = self._files.get(frame_key(ctx.frame.image_path, ctx.frame.index))
         else:
             video = c.carry and not ctx.frame.still and ctx.previous is not None
-            det, refused = self.find(ctx.frame.image, ctx.calib.camera, self._memory if video else None)
+            det, refused = self.find(ctx.frame.image, ctx.calib.camera, self._memory if video else None,
+                                     raw=ctx.prefetched)
         h = det.xyxy[:, 3] - det.xyxy[:, 1]
         det = det[(h >= c.min_height) & (c.keep_other | (det.cls != "other"))]
         if self._files is None and c.carry and not ctx.frame.still:

@@ -278,11 +278,16 @@ class Stereo(Stage):
         return StereoResult(disp, depth, xyz, rgb, cfg.scale, cfg.block_size, cfg.disparity_sigma, cfg.box_samples,
                             cfg.depth_gate, cfg.depth_gate_floor)
 
+    def prefetch(self, frame) -> StereoResult | None:
+        """The pair's disparity and points, which need the two images alone."""
+        right = frame.right
+        return None if right is None else self.compute(frame.image, right, frame.calib)
+
     def process(self, ctx: Context) -> dict:
         right = ctx.frame.right
         if right is None:  # a mono source: nothing to match (keeps default stage lists usable)
             return {}
-        res = self.compute(ctx.frame.image, right, ctx.calib)
+        res = ctx.prefetched if ctx.prefetched is not None else self.compute(ctx.frame.image, right, ctx.calib)
         ctx.provide("disparity", res)
         ctx.save("points", ".ply", ply_bytes(res.xyz, res.rgb))
         # drawn only when the run has debug on

@@ -186,3 +186,52 @@ def test_debug_drawing_is_timed_apart_from_the_stage(source, tmp_path):
     assert not (tmp_path / "plain").exists()
     Runner(source, tmp_path / "plain", [SlowDrawing()]).run(progress=False)  # debug off: never drawn
     assert json.loads((tmp_path / "plain/frames/000000.json").read_text())["debug"] == {}
+
+
+class Ahead(Stage):
+    """Brightness worked out ahead of time, in the runner's second thread."""
+
+    name = "ahead"
+    provides = ("objects", "objects.cls", "objects.score")
+
+    def __init__(self, config=None, fail_at=None):
+        super().__init__(config)
+        self.threads: dict[int, str] = {}
+        self.inline: list[int] = []
+        self.fail_at = fail_at
+
+    def prefetch(self, frame):
+        import threading
+
+        if frame.index == self.fail_at:
+            raise ValueError("no good")
+        self.threads[frame.index] = threading.current_thread().name
+        return round(float(frame.image.mean()) / 255.0, 6)
+
+    def process(self, ctx):
+        if ctx.prefetched is None:
+            self.inline.append(ctx.frame.index)
+        score = ctx.prefetched if ctx.prefetched is not None else round(float(ctx.frame.image.mean()) / 255.0, 6)
+        return {"objects": [{"key": 0, "cls": "car", "score": score}]}
+
+
+def test_prefetch_runs_in_the_second_thread_ahead_and_gives_the_same_frames(image_folder, calib_file, tmp_path):
+    stage = Ahead()
+    summary = Runner(open_source(image_folder, calib_file), tmp_path / "a", [stage, Count()]).run(progress=False)
+    assert stage.inline == [] and set(stage.threads) == set(range(5))
+    assert all(name.startswith("twin-ahead") for name in stage.threads.values())
+    assert "ahead ahead" in summary.timings and summary.timings["ahead ahead"]["frames"] == 5
+    plain = Runner(open_source(image_folder, calib_file), tmp_path / "b", [Bright(), Count()])
+    plain.run(progress=False)
+    for i in range(5):
+        name = f"{i:06d}.json"
+        a = json.loads((tmp_path / "a" / "frames" / name).read_text())
+        b = json.loads((tmp_path / "b" / "frames" / name).read_text())
+        assert a["objects"] == b["objects"]
+
+
+def test_a_prefetch_error_is_the_stages_on_that_frame(image_folder, calib_file, tmp_path):
+    runner = Runner(open_source(image_folder, calib_file), tmp_path / "a", [Ahead(fail_at=3)])
+    with pytest.raises(StageError, match="stage 'ahead' failed on frame 3: ValueError: no good"):
+        runner.run(progress=False)
+    assert sorted(p.name for p in (tmp_path / "a" / "frames").iterdir()) == [f"{i:06d}.json" for i in range(3)]

@@ -29,6 +29,7 @@ import sys
 import time
 import traceback
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -148,6 +149,12 @@ class Runner:
         self.continuity = Continuity(source)  # which frames follow the one before (cuts)
         self._lock: RunLock | None = None
         self._stage_ms = self._debug_ms = 0.0  # time in stages and in debug drawing, this frame
+        # the second core: stages' prefetch() of a frame (the detector's network, stereo
+        # matching) and its image decoding run in this thread while the frame before is made
+        self._ahead_stages = {s.name for s in self.stages if type(s).prefetch is not Stage.prefetch}
+        self._pool: ThreadPoolExecutor | None = None
+        self._futures: dict[tuple[str, int], Future] = {}
+        self._early: dict[int, FrameInput] = {}  # frames whose work went ahead (their images decode once)
 
     # -- configuration -------------------------------------------------------------------
     def config(self) -> dict:
@@ -200,7 +207,33 @@ class Runner:
     def _frame(self, i: int) -> FrameInput:
         if self._last is not None and self._last.index == i:
             return self._last
-        return self.source.frame(i)
+        return self._early.get(i) or self.source.frame(i)
+
+    def _ahead(self, stage: Stage, f: FrameInput) -> Future:
+        """``stage.prefetch(f)`` in the second thread (once per stage and frame). All of a
+        stage's prefetch work goes through that one thread, so it never runs twice at once."""
+        key = (stage.name, f.index)
+        fut = self._futures.get(key)
+        if fut is None:
+            def work():
+                t0 = time.perf_counter()
+                out = stage.prefetch(f)
+                self.timings.add(f"{stage.name} ahead", (time.perf_counter() - t0) * 1e3)
+                return out
+            fut = self._futures[key] = self._pool.submit(work)
+        return fut
+
+    def _prefetch(self, i: int, n: int) -> None:
+        """Start the work of frame ``i`` that needs only its images, unless it is made already."""
+        if self._pool is None or not self._ahead_stages or i >= n or i in self._early or \
+                (self.out / "frames" / f"{frame_name(i)}.json").is_file():
+            return
+        self._early = {k: v for k, v in self._early.items() if k >= i - 1}
+        f = self._early[i] = self._frame(i)
+        self._pool.submit(lambda: (f.image, f.right))  # decoding, first in the thread's queue
+        for stage in self.stages:
+            if stage.name in self._ahead_stages:
+                self._ahead(stage, f)
 
     # -- inputs ----------------------------------------------------------------------------
     def _inputs_path(self, i: int) -> Path:
@@ -338,8 +371,16 @@ class Runner:
             f.image  # noqa: B018 - decode outside the stage's timing (it is I/O)
             if stage.needs_right and f.load_right is not None:
                 f.right  # noqa: B018
+        fut = self._ahead(stage, f) if self._pool is not None and stage.name in self._ahead_stages else None
+
+        def call() -> dict:
+            if fut is not None:
+                ctx.prefetched = fut.result()  # the stage's own error, if it raised there
+                del self._futures[(stage.name, f.index)]
+            return stage.process(ctx)
+
         t0 = time.perf_counter()
-        frag = self._guarded(stage, f, lambda: stage.process(ctx))
+        frag = self._guarded(stage, f, call)
         ms = (time.perf_counter() - t0) * 1e3
         self.timings.add(stage.name, ms)
         self._stage_ms += ms
@@ -492,6 +533,8 @@ class Runner:
         computed = reused = dropped = 0
         t0 = time.perf_counter()
         clock = RealtimeClock(self.source, start) if self.realtime else None
+        if clock is None and self._ahead_stages:  # a realtime run does not know its next frame
+            self._pool = ThreadPoolExecutor(1, thread_name_prefix="twin-ahead")
         # disable=None: tqdm stays silent when stderr is not a terminal (logs, CI)
         bar = tqdm(total=n - start, unit="frame", disable=None if progress else True, desc=self.out.name,
                    dynamic_ncols=True)
@@ -500,6 +543,8 @@ class Runner:
             while i < n:
                 self._stage_ms = self._debug_ms = 0.0
                 t_frame = time.perf_counter()
+                self._prefetch(i, n)  # (the first frame's; the others' went ahead with the frame before)
+                self._prefetch(i + 1, n)
                 if self._process(i):
                     computed += 1
                     # runner overhead: the frame's wall time less the time inside stages
@@ -519,6 +564,9 @@ class Runner:
                 i += step
         finally:
             bar.close()
+            if self._pool is not None:
+                self._pool.shutdown(wait=True, cancel_futures=True)
+                self._pool, self._futures, self._early = None, {}, {}
             seconds = time.perf_counter() - t0
             done = sum(1 for _ in (self.out / "frames").glob("*.json")) if (self.out / "frames").is_dir() else 0
             finished = done >= len(self.source) or (clock is not None and i >= n)

@@ -106,6 +106,7 @@ class Context:
     stage: str = ""  # who is asking, for error messages
     providers: dict[str, str] = field(default_factory=dict)  # product -> providing stage
     provided: dict[str, Any] = field(default_factory=dict)  # products this stage handed over
+    prefetched: Any = None  # what the stage's prefetch() made of this frame ahead of time, if it ran
 
     def __post_init__(self) -> None:
         # rows given without keys (tests, tools) are keyed by their index
@@ -176,6 +177,13 @@ class Stage:
 
     def process(self, ctx: Context) -> dict:
         raise NotImplementedError
+
+    def prefetch(self, frame: FrameInput) -> Any:
+        """Work on ``frame`` that needs its images and the stage's config only (no state,
+        no products, no previous frame), which the runner may do in a second thread while
+        the frame before is made: :meth:`process` then finds it as ``ctx.prefetched`` and
+        must give the same result as without it. None (the default): nothing to do ahead."""
+        return None
 
     def state_dict(self) -> Any:
         return None
