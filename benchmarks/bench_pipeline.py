@@ -64,16 +64,18 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=30, help="frames per run (default: %(default)s)")
     ap.add_argument("--repeats", type=int, default=3, help="runs per source (default: %(default)s)")
     ap.add_argument("--stages", help="comma-separated stages (default: all)")
+    ap.add_argument("--only", choices=("mono", "stereo"), help="measure one of the two sources")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        if args.mono is None or args.stereo is None:
+        if (args.mono is None and args.only != "stereo") or (args.stereo is None and args.only != "mono"):
             synth = synthesize(tmp / "synth", frames=args.frames, seed=0, preset="kitti", progress=False)
         mono = {"path": args.mono, "calib_file": args.calib, "fps": args.fps} if args.mono else \
-            {"path": synth / "left", "calib_file": synth / "calib.yaml", "kind": "images", "fps": 10.0}
-        stereo = {"path": args.stereo} if args.stereo else {"path": synth}
-        rows = [measure(mono, args.frames, args.repeats, args.stages, tmp, "mono"),
-                measure(stereo, args.frames, args.repeats, args.stages, tmp, "stereo")]
+            {"path": synth / "left", "calib_file": synth / "calib.yaml", "kind": "images", "fps": 10.0} \
+            if args.only != "stereo" else None
+        stereo = {"path": args.stereo} if args.stereo else {"path": synth} if args.only != "mono" else None
+        rows = [measure(src, args.frames, args.repeats, args.stages, tmp, name)
+                for name, src in (("mono", mono), ("stereo", stereo)) if args.only in (None, name)]
     for r in rows:
         print(f"{r['name']:<7} {r['size']:>9}  {r['frames']} frames: {r['fps_best']:.2f} frames/s uncontended "
               f"(best of {len(r['fps_all'])}), median {r['fps_median']:.2f}")

@@ -63,6 +63,11 @@ class DetectConfig(StageConfig):
     carry: int = option(3, 0)
     carry_after: int = option(2, 1)
     carry_decay: float = option(0.9, 0, 1)
+    # video: the networks run on every N-th frame only (frame index a multiple of N); in
+    # between, the last frame's road objects are carried as through a miss (needs carry > 0;
+    # lights and signs are then found on those frames only). 1 = every frame. For speed:
+    # N = 2 halves the detector's time, at a cost the README measures
+    every: int = option(1, 1)
 
 
 def road_agrees(det: Objects, camera, fit: float, min_px: float) -> np.ndarray:
@@ -363,9 +368,14 @@ class Detect(Stage):
     def prefetch(self, frame) -> Objects | None:
         """The network's boxes, which need the image alone (the runner's second thread runs
         the network on the next frame while this one is made)."""
-        if self._files is not None:
+        if self._files is not None or self._skips(frame.index):
             return None
         return self._raw(frame.image, 0 < self.config.geometry_score < self.config.score_threshold)
+
+    def _skips(self, index: int) -> bool:
+        """Whether frame ``index`` of a video is one the networks skip (``every``)."""
+        c = self.config
+        return c.every > 1 and c.carry > 0 and index % c.every != 0
 
     def find(self, image: np.ndarray, camera: Camera | None = None, memory: dict | None = None,
              raw: Objects | None = None) -> tuple[Objects, dict]:
@@ -422,10 +432,13 @@ class Detect(Stage):
         c = self.config
         k = ctx.calib.camera.intrinsics
         refused: dict = {}
+        video = self._files is None and c.carry and not ctx.frame.still and ctx.previous is not None
+        skip = video and bool(self._memory) and self._skips(ctx.frame.index)
         if self._files is not None:  # replayed boxes are taken as they are
             det = self._files.get(frame_key(ctx.frame.image_path, ctx.frame.index))
+        elif skip:  # the networks rest: everything of the last frame is carried
+            det, refused = Objects.empty(), self._memory.get("refused") or {}
         else:
-            video = c.carry and not ctx.frame.still and ctx.previous is not None
             det, refused = self.find(ctx.frame.image, ctx.calib.camera, self._memory if video else None,
                                      raw=ctx.prefetched)
         h = det.xyxy[:, 3] - det.xyxy[:, 1]
@@ -433,7 +446,8 @@ class Detect(Stage):
         if self._files is None and c.carry and not ctx.frame.still:
             memory = self._memory if ctx.previous is not None else None
             images = (grey(ctx.previous.image), grey(ctx.frame.image)) if memory else (None, None)
-            det, self._memory = carry(*images, det, memory, c.carry, c.carry_after, c.carry_decay)
+            det, self._memory = carry(*images, det, memory, max(c.carry, c.every - 1), 1 if skip else c.carry_after,
+                                      c.carry_decay)
             self._memory["refused"] = refused
         scene = to_scene(det, k.width, k.height)
         stops = det[det.cls == "stop_sign"]

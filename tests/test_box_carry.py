@@ -95,3 +95,29 @@ def test_continues_marks_boxes_that_follow_the_last_frame():
     det = dets([1, 0, 11, 10], [50, 0, 60, 10])
     assert continues(det, memory).tolist() == [True, False]
     assert continues(det, None) is None
+
+
+def test_detect_every_second_frame_carries_the_frames_between(tmp_path):
+    """detect.every=2: the networks see frames 0, 2, 4; frames 1, 3 hold the last frame's road
+    objects, carried; the frames the networks see are as without the option."""
+    import json
+
+    from twin.cli import build_stages
+    from twin.runner import Runner
+    from twin.sources import open_source
+    from twin.synth import synthesize
+
+    data = synthesize(tmp_path / "synth", frames=5, seed=1, preset="small", progress=False)
+
+    def run(name: str, *options: str) -> list[dict]:
+        Runner(open_source(data / "left", data / "calib.yaml"), tmp_path / name,
+               build_stages("detect", list(options))).run(progress=False)
+        return [json.loads(p.read_text()) for p in sorted((tmp_path / name / "frames").glob("*.json"))]
+
+    every, base = run("every", "detect.every=2"), run("base")
+    for i in (1, 3):
+        objs = every[i]["objects"]
+        assert objs and all(o.get("carried", 0) >= 1 for o in objs)
+        assert len(objs) <= len(every[i - 1]["objects"])
+    assert all(o.get("carried", 0) == 0 for o in every[0]["objects"])
+    assert [o["cls"] for o in every[0]["objects"]] == [o["cls"] for o in base[0]["objects"]]

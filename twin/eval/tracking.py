@@ -44,6 +44,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--boxes", choices=("gt",), default="gt", help="replay the labelled boxes (default)")
     p.add_argument("--sequences", help="comma-separated sequence ids (default: all labelled)")
     p.add_argument("--max-range", type=float, default=40.0, help="metres (default: %(default)s)")
+    p.add_argument("--set", action="append", default=[], metavar="STAGE.OPTION=VALUE",
+                   help="synthetic: an option of the detect, lift or track stage, as for twin run")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -179,16 +181,17 @@ def drop_hidden(truth: list[dict], output: list[dict], min_visible: float) -> tu
 
 
 def run_synthetic(args: argparse.Namespace) -> dict:
+    from twin.cli import build_stages
     from twin.runner import Runner
     from twin.sources import open_source
-    from twin.stages import Detect, Lift, Track
     from twin.synth import synthesize
 
     with tempfile.TemporaryDirectory() as tmp:
         data = synthesize(Path(tmp) / "synth", frames=args.frames, seed=args.synth_seed, preset=args.preset,
                           progress=not args.quiet)
         truth = [json.loads(p.read_text()) for p in sorted((data / "truth").glob("*.json"))]
-        summary = Runner(open_source(data), Path(tmp) / "run", [Detect(), Lift(), Track()]).run(progress=not args.quiet)
+        stages = build_stages("detect,lift,track", args.set)
+        summary = Runner(open_source(data), Path(tmp) / "run", stages).run(progress=not args.quiet)
         frames = [json.loads(p.read_text()) for p in sorted((Path(tmp) / "run" / "frames").glob("*.json"))]
     road = set(FAMILY)
     gt, out = [], []
