@@ -19,12 +19,13 @@ from .lanes import Lanes
 from .lead import Lead
 from .lift import Lift
 from .motion import Motion
+from .pose import Pose
 from .signs import Signs
 from .stereo import Stereo
 from .track import Track
 from .traffic_lights import TrafficLights
 
 STAGES: dict[str, type[Stage]] = {s.name: s for s in (Detect, Lift, Track, Stereo, Lanes, TrafficLights, Signs,
-                                                        Brake, Indicator, Flow, Ego, Motion, Lead, Events)}
+                                                        Brake, Indicator, Pose, Flow, Ego, Motion, Lead, Events)}
 for _stage in STAGES.values():
     check_declarations(_stage)

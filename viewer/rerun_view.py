@@ -64,8 +64,8 @@ from twin.vocab import WARNING_EVENTS
 from .run_folder import (FOLLOW_EYE, LABEL_LIFT, MESH_FOR_SIGN, MeshLibrary, Odometry, RunFolder, bind_address,
                          check_port, ego_lane_surface, fixture_placement, lamp_cubes, lamp_size, lane_strips,
                          light_label, mat_to_quat_xyzw, mesh_for, object_label, object_placement, object_size,
-                         port_open, read_image, road_surface, server_port, sign_label, skeleton_segments, url_host,
-                         velocity_arrow, yaw_quat_xyzw)
+                         port_open, posed, read_image, road_surface, server_port, sign_label, skeleton_segments,
+                         url_host, velocity_arrow, yaw_quat_xyzw)
 
 APP_ID = "twin"
 EGO_MESH_OFFSET = (-0.9, 0.0, 0.0)  # the ego car's centre behind the camera, m
@@ -390,7 +390,9 @@ class RecordingWriter:
                 self._row(f"{base}/labels", "Points3D", style={"colors": [color], "radii": [0.02], "show_labels": True},
                           positions=tops, labels=lab)
                 if has_mesh:
-                    self._poses(f"world/ego/meshes/{cls}", [object_placement(o, nominal) for o in in3d])
+                    # a person whose pose is known is drawn as its skeleton instead
+                    self._poses(f"world/ego/meshes/{cls}", [object_placement(o, nominal) for o in in3d
+                                                            if not posed(o)])
                 for o in in3d:
                     arrow = velocity_arrow(o)
                     if arrow is not None:

@@ -985,3 +985,9 @@ def skeleton_segments(keypoints: list[Keypoint], space: str = "xyz", min_score: 
     segs = [(pos[a], pos[b]) for a, b in COCO_SKELETON if a in pos and b in pos]
     d = 3 if space == "xyz" else 2
     return np.asarray(segs, dtype=np.float64).reshape(-1, 2, d)
+
+
+def posed(obj: Object, min_bones: int = 6) -> bool:
+    """Whether ``obj``'s skeleton is known well enough (``min_bones`` confident bones in 3D)
+    to be drawn instead of the stock pedestrian mesh."""
+    return bool(obj.keypoints) and len(skeleton_segments(obj.keypoints, "xyz")) >= min_bones

@@ -35,7 +35,7 @@ from .run_folder import (FOLLOW_EYE, LABEL_LIFT, LAMP_SLOTS, MESH_FOR_CLASS, MES
                          Odometry, RunFolder, bind_address, check_port, ego_lane_surface, fixture_placement,
                          lamp_offsets, lamp_size, lamps_lit, lane_strips, lead_label, light_label, mat_to_quat_xyzw,
                          object_info, object_label, object_size, read_image, ribbon, road_surface, server_port,
-                         sign_label, skeleton_segments, url_host, velocity_arrow, yaw_quat_wxyz)
+                         posed, sign_label, skeleton_segments, url_host, velocity_arrow, yaw_quat_wxyz)
 
 LAYERS = ("road & lanes", "objects", "labels", "velocity", "lamps", "traffic lights", "signs", "skeletons",
           "point clouds", "camera image")
@@ -529,6 +529,7 @@ class ViserTwin:
             self._set(t.frame, "visible", True)
             self._set(t.frame, "position", o.center)
             self._set(t.frame, "wxyz", yaw_quat_wxyz(o.yaw or 0.0), 1e-4)
+            self._set(t.body, "visible", not posed(o))  # a known pose is drawn as its skeleton instead
             if nominal is not None and self._glb_for(mesh, tint=palette.class_color(o.cls)) is not None:
                 self._set(t.body, "position", (0.0, 0.0, -H / 2))
                 self._set(t.body, "scale", (L / nominal[0], W / nominal[1], H / nominal[2]), 1e-3)

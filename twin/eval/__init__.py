@@ -21,6 +21,7 @@ EVALUATIONS: dict[str, str] = {
     "lights": "twin.eval.lights",
     "signs": "twin.eval.signs",
     "events": "twin.eval.events",
+    "pose": "twin.eval.pose",
 }
 """Evaluation name -> module path."""
 
