@@ -126,6 +126,8 @@ def test_objects_batched_by_class(recording, run_dir):
     people = rows["/world/ego/objects/person"][FRAMES - 1]
     assert len(people["Boxes3D:centers"]) == 2
     assert len(rows["/world/ego/skeletons"][FRAMES - 1]["LineStrips3D:strips"]) >= 2 * 12
+    # both people's poses are known: drawn as skeletons, the stock mesh hidden (one zero-scale pose)
+    assert rows["/world/ego/meshes/person"][FRAMES - 1]["InstancePoses3D:scales"] == [[0.0, 0.0, 0.0]]
     moving = [o for o in last.objects if o.motion == "moving"]
     assert len(rows["/world/ego/velocity"][FRAMES - 1]["Arrows3D:vectors"]) == len(moving)
     assert len(rows["/world/ego/camera/image/objects"][FRAMES - 1]["Boxes2D:centers"]) == \

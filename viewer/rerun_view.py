@@ -279,13 +279,14 @@ class RecordingWriter:
 
     def _poses(self, entity: str, placements) -> None:
         f32 = np.float32
-        self._row(entity, "InstancePoses3D",
-                  # no instance at all: one pose with zero scale hides the static mesh
-                  empty={"translations": np.array([[0.0, 0.0, -100.0]], f32), "scales": np.zeros((1, 3), f32),
-                         "quaternions": np.array([[0.0, 0.0, 0.0, 1.0]], f32)},
-                  translations=np.array([p.translation for p in placements], f32),
-                  quaternions=np.array([yaw_quat_xyzw(p.yaw) for p in placements], f32),
-                  scales=np.array([p.scale for p in placements], f32))
+        # no instance at all: one pose with zero scale hides the static mesh
+        empty = {"translations": np.array([[0.0, 0.0, -100.0]], f32), "scales": np.zeros((1, 3), f32),
+                 "quaternions": np.array([[0.0, 0.0, 0.0, 1.0]], f32)}
+        fields = empty if not placements else {
+            "translations": np.array([p.translation for p in placements], f32),
+            "quaternions": np.array([yaw_quat_xyzw(p.yaw) for p in placements], f32),
+            "scales": np.array([p.scale for p in placements], f32)}
+        self._row(entity, "InstancePoses3D", empty=empty, **fields)
 
     # per frame ------------------------------------------------------------------------
     def log_frame(self, frame) -> None:
