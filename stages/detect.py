@@ -24,6 +24,7 @@ from twin.stage import Context, Stage, StageConfig, option
 from twin.vocab import COCO_TO_TWIN, PART_PRONE, ROAD_CLASSES, VEHICLES
 
 from .box_carry import carry, continues, follow
+from .cone_proposals import find_cones
 from .draw import draw_boxes
 
 
@@ -68,6 +69,9 @@ class DetectConfig(StageConfig):
     # lights and signs are then found on those frames only). 1 = every frame. For speed:
     # N = 2 halves the detector's time, at a cost the README measures
     every: int = option(1, 1)
+    # traffic cones from their paint (no bundled network knows them; stages.cone_proposals)
+    cones: bool = True
+    cone_min_height: float = option(12.0, 1)  # px
 
 
 def road_agrees(det: Objects, camera, fit: float, min_px: float) -> np.ndarray:
@@ -231,6 +235,22 @@ def to_scene(det: Objects, width: int, height: int, margin: float = 2.0) -> dict
                 row["carried"] = int(n)
             objects.append(row)
     return {"objects": objects, "traffic_lights": lights}
+
+
+def with_cones(det: Objects, image: np.ndarray, camera: Camera | None, min_height: float) -> Objects:
+    """``det`` and the traffic cones of ``image`` (:func:`stages.cone_proposals.find_cones`)
+    that are no part of a found object: not half inside any box (a vehicle's amber or red
+    lamp, a worker's orange vest), not overlapping one by IoU 0.3."""
+    boxes, scores = find_cones(image, camera, min_height)
+    keep = np.ones(len(boxes), bool)
+    if len(boxes) and len(det):
+        keep &= (box_containment(boxes, det.xyxy).max(axis=1) < 0.5) & (box_iou(boxes, det.xyxy).max(axis=1) < 0.3)
+    n = int(keep.sum())
+    if not n:
+        return det
+    return Objects.create(np.vstack([det.xyxy, boxes[keep]]), [*det.score.tolist(), *scores[keep].tolist()],
+                          [*det.cls.tolist(), *["cone"] * n],
+                          **{name: [*col, *([None] * n)] for name, col in det.fields.items()})
 
 
 def frame_key(image_path: str | None, index: int) -> int:
@@ -449,6 +469,8 @@ class Detect(Stage):
             det, self._memory = carry(*images, det, memory, max(c.carry, c.every - 1), 1 if skip else c.carry_after,
                                       c.carry_decay)
             self._memory["refused"] = refused
+        if self._files is None and c.cones:  # after the carried boxes: their lamps are no cones either
+            det = with_cones(det, ctx.frame.image, ctx.calib.camera, c.cone_min_height)
         scene = to_scene(det, k.width, k.height)
         stops = det[det.cls == "stop_sign"]
         ctx.provide("coco_signs", stops)

@@ -22,6 +22,7 @@ EVALUATIONS: dict[str, str] = {
     "signs": "twin.eval.signs",
     "events": "twin.eval.events",
     "pose": "twin.eval.pose",
+    "roadside": "twin.eval.roadside",
 }
 """Evaluation name -> module path."""
 
