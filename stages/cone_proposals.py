@@ -14,7 +14,8 @@ paint every cone shares (:func:`find_cones`):
    of its box;
 4. **alone**: a cone is a blob of paint on something else. The ring around its box (a
    box width either side, half its height above, a quarter below) holds at most
-   ``max_ring`` (0.08) of paint, and the paint's median colour (a, b) differs from the
+   ``max_ring`` (0.08) of paint other than that of blobs of a cone's shape (its neighbours
+   in a row of cones), and the paint's median colour (a, b) differs from the
    ring's by a chroma of 10 or more; so brick paving, brown walls, tree trunks and flower
    beds, which have the hue in patches of every size, are refused. A blob cut by the image
    border shows no whole shape and is refused too;
@@ -92,10 +93,10 @@ def horizon_row(camera: Camera) -> float:
 
 
 def stands_alone(lab: np.ndarray, mask: np.ndarray, box: np.ndarray, max_ring: float = 0.08,
-                 min_contrast: float = 10.0) -> bool:
-    """Whether the paint in ``box`` (x1 y1 x2 y2 px) of ``mask`` is a blob alone: little
-    paint in the ring around it, and the blob's colour apart from the ring's (``lab``:
-    the image in OpenCV's 8-bit CIELAB)."""
+                 min_contrast: float = 10.0, paint_in: np.ndarray | None = None) -> bool:
+    """Whether the paint in ``box`` (x1 y1 x2 y2 px) is a blob alone: little paint of
+    ``mask`` in the ring around it, and the blob's colour (its paint in ``paint_in``,
+    default ``mask``) apart from the ring's (``lab``: the image in OpenCV's 8-bit CIELAB)."""
     x1, y1, x2, y2 = (int(round(v)) for v in box)
     w, h = x2 - x1, y2 - y1
     H, W = mask.shape
@@ -106,7 +107,7 @@ def stands_alone(lab: np.ndarray, mask: np.ndarray, box: np.ndarray, max_ring: f
     ring[y1 - Y1:y2 - Y1, x1 - X1:x2 - X1] = False
     if not ring.any() or mask[Y1:Y2, X1:X2][ring].mean() > max_ring:
         return False
-    inside = mask[y1:y2, x1:x2].astype(bool)
+    inside = (mask if paint_in is None else paint_in)[y1:y2, x1:x2].astype(bool)
     ab_in = np.median(lab[y1:y2, x1:x2, 1:][inside].astype(np.float64), axis=0)
     ab_ring = np.median(lab[Y1:Y2, X1:X2, 1:][ring].astype(np.float64), axis=0)
     return bool(np.hypot(*(ab_in - ab_ring)) >= min_contrast)
@@ -127,17 +128,20 @@ def find_cones(image_bgr: np.ndarray, camera: Camera | None = None, min_height: 
     if not len(keep):
         return np.zeros((0, 4)), np.zeros(0)
     parts = stats[keep, :4].astype(np.float64)
-    boxes, scores = [], []
+    shaped, ids = [], []  # blobs of a cone's shape, and their components
     for g in join_parts(parts):
         x1, y1 = parts[g, 0].min(), parts[g, 1].min()
         x2, y2 = (parts[g, 0] + parts[g, 2]).max(), (parts[g, 1] + parts[g, 3]).max()
         if y2 - y1 < min_height:
             continue
-        sub = np.isin(labels[int(y1):int(y2), int(x1):int(x2)], keep[g])
-        ok, score = cone_shape(sub)
-        if ok and stands_alone(lab, mask, np.array([x1, y1, x2, y2])):
-            boxes.append([x1, y1, x2, y2])
-            scores.append(0.5 + 0.5 * score)
+        ok, score = cone_shape(np.isin(labels[int(y1):int(y2), int(x1):int(x2)], keep[g]))
+        if ok:
+            shaped.append((np.array([x1, y1, x2, y2]), 0.5 + 0.5 * score))
+            ids.extend(keep[g])
+    # a row of cones: a neighbour in the ring is no paint around this one
+    lone = mask & ~np.isin(labels, ids) if shaped else mask
+    alone = [(b, sc) for b, sc in shaped if stands_alone(lab, lone, b, paint_in=mask)]
+    boxes, scores = [b for b, _ in alone], [sc for _, sc in alone]
     boxes, scores = np.array(boxes, np.float64).reshape(-1, 4) + [0, top, 0, top], np.array(scores, np.float64)
     if camera is not None and len(boxes):
         foot = np.column_stack(((boxes[:, 0] + boxes[:, 2]) / 2, boxes[:, 3]))

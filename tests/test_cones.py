@@ -114,3 +114,29 @@ def test_eval_roadside_refuses_other_folders(tmp_path):
     res = subprocess.run([sys.executable, "-m", "twin", "eval", "roadside", str(tmp_path)], capture_output=True,
                          text=True, timeout=60)
     assert res.returncode != 0 and "not a nuScenes mono3d" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_synthetic_cones_are_drawn_and_listed_and_leave_the_rest_unchanged(tmp_path):
+    from twin.synth import synthesize
+
+    plain = synthesize(tmp_path / "plain", frames=2, seed=0, preset="small")
+    coned = synthesize(tmp_path / "cones", frames=2, seed=0, preset="small", cones=True)
+    truth = json.loads((coned / "truth" / "000000.json").read_text())
+    cones = [o for o in truth["objects"] if o["cls"] == "cone"]
+    assert len(cones) >= 2 and all(o["motion"] == "parked" and o["subclass"] == "traffic_cone" for o in cones)
+    assert all(0.6 < o["size"][2] < 0.8 for o in cones)
+    before = json.loads((plain / "truth" / "000000.json").read_text())
+    assert [o for o in truth["objects"] if o["cls"] != "cone"] == before["objects"]
+    img = cv2.imread(str(coned / "left" / "000000.png"))
+    b = cones[0]["box"]
+    crop = img[int(b["y1"]):int(b["y2"]) + 1, int(b["x1"]):int(b["x2"]) + 1]
+    assert (crop[..., 2].astype(int) - crop[..., 0] > 100).mean() > 0.2  # orange paint where the truth says
+
+
+def test_eval_roadside_on_a_synthetic_sequence():
+    res = subprocess.run([sys.executable, "-m", "twin", "eval", "roadside", "--synth-seed", "0", "--frames", "30",
+                          "--quiet"], capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr
+    m = json.loads(res.stdout.strip().splitlines()[-1])
+    assert m["layout"] == "synthetic" and m["cone_gt"] > 20
+    assert m["cone_recall"] >= 0.4 and m["cone_precision"] >= 0.9 and m["cone_range_err_median"] < 0.05

@@ -150,7 +150,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
     if args.frames < 1:
         raise InputError("--frames must be at least 1")
     out = synthesize(Path(args.out), frames=args.frames, seed=args.seed, preset=args.preset,
-                     progress=not args.quiet)
+                     progress=not args.quiet, cones=args.cones)
     print(f"wrote {args.frames} synthetic frames ({args.preset}, seed {args.seed}) to {out}")
     return 0
 
@@ -335,6 +335,8 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0, help="scene seed (default: %(default)s)")
     s.add_argument("--preset", choices=("small", "kitti"), default="small",
                    help="small = 640x360 for tests, kitti = 1242x375 for benchmarks (default: %(default)s)")
+    s.add_argument("--cones", action="store_true",
+                   help="add a row of traffic cones at the ego lane's edge every block (the rest is unchanged)")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_synth)
 

@@ -13,6 +13,11 @@ are projected 3D boxes, looser than the paint). Keys: ``cone_recall``,
 
 **KITTI object** (``label_2/``, ``image_2/``, ``calib/``): KITTI labels no cones, so every
 cone called is counted false: ``cone_fp_per_frame`` and ``cones``.
+
+**Synthetic** (``--synth-seed S``): a ``twin synth --cones`` sequence (``--frames``, KITTI
+preset) runs through the detect and lift stages as a video; the truth's cones at least the
+stage's ``cone_min_height`` tall and not cut by the image border count, a cone called on a
+smaller or cut one is neither found nor false. Same keys as nuScenes.
 """
 
 from __future__ import annotations
@@ -27,11 +32,15 @@ import numpy as np
 from twin.errors import InputError
 from twin.objects import box_iou
 
-HELP = "traffic cones: recall, precision and range on the nuScenes mono3d layout; false cones on KITTI object"
+HELP = ("traffic cones: recall, precision and range on the nuScenes mono3d layout or a synthetic sequence "
+        "(--synth-seed); false cones on KITTI object")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("data_dir", help="nuScenes folder (*mono3d*.json + samples/) or KITTI object folder (label_2/)")
+    p.add_argument("data_dir", nargs="?", help="nuScenes folder (*mono3d*.json + samples/) or KITTI object folder "
+                   "(label_2/); omit with --synth-seed")
+    p.add_argument("--synth-seed", type=int, help="evaluate on a synthetic sequence with cones of this seed")
+    p.add_argument("--frames", type=int, default=90, help="synthetic: frames (default: %(default)s)")
     p.add_argument("--iou", type=float, default=0.3, help="nuScenes: IoU a found cone needs (default: %(default)s)")
     p.add_argument("--set", action="append", default=[], metavar="STAGE.OPTION=VALUE",
                    help="an option of the detect stage")
@@ -89,18 +98,12 @@ def run_nuscenes(data: Path, labels: Path, detect, quiet: bool, iou_min: float) 
         cones = [a for a in anns if a["image_id"] == img["id"] and a.get("category_name") == "traffic_cone"]
         gt = np.array([[x, y, x + w, y + h] for x, y, w, h in (a["bbox"] for a in cones)]).reshape(-1, 4)
         boxes, ranges = cones_of(detect, image, nuscenes_camera(img))
-        iou = box_iou(boxes, gt)
-        taken = set()
-        for d in np.argsort(-iou.max(axis=1) if len(gt) else np.zeros(len(boxes))):
-            g = int(np.argmax(iou[d])) if len(gt) else -1
-            if g >= 0 and iou[d, g] >= iou_min and g not in taken:
-                taken.add(g)
-                x, _, z = cones[g]["bbox_cam3d"][:3]
-                r_gt = float(np.hypot(x, z))
-                errors.append(abs(ranges[d] - r_gt) / r_gt)
-            else:
-                fp += 1
-        gt_n, tp = gt_n + len(gt), tp + len(taken)
+        pairs, false = match_cones(boxes, gt, np.ones(len(gt), bool), iou_min)
+        for d, g in pairs:
+            x, _, z = cones[g]["bbox_cam3d"][:3]
+            r_gt = float(np.hypot(x, z))
+            errors.append(abs(ranges[d] - r_gt) / r_gt)
+        gt_n, tp, fp = gt_n + len(gt), tp + len(pairs), fp + false
     return {"layout": "nuscenes", "frames": len(images), "cone_gt": gt_n,
             "cone_recall": round(tp / gt_n, 4) if gt_n else None,
             "cone_precision": round(tp / (tp + fp), 4) if tp + fp else None,
@@ -122,15 +125,79 @@ def run_kitti(data: Path, detect, quiet: bool) -> dict:
             "cone_fp_per_frame": round(cones / max(len(source), 1), 4)}
 
 
+def match_cones(boxes: np.ndarray, truth: np.ndarray, counted: np.ndarray, iou_min: float) -> tuple[list, int]:
+    """Pairs ``(found, truth)`` of cone boxes by IoU (greedy, best first) with the truth
+    cones that count (``counted``), and the number of false cones: those matching no truth
+    cone at all (one matching an uncounted cone is neither)."""
+    iou = box_iou(boxes, truth)
+    pairs, taken, false = [], set(), 0
+    best = iou.max(axis=1) if len(truth) else np.zeros(len(boxes))
+    for d in np.argsort(-best, kind="stable"):
+        order = np.argsort(-iou[d], kind="stable") if len(truth) else []
+        g = next((int(g) for g in order if iou[d, g] >= iou_min and g not in taken), -1)
+        if g < 0:
+            false += 1
+        else:
+            taken.add(g)
+            if counted[g]:
+                pairs.append((int(d), g))
+    return pairs, false
+
+
+def run_synthetic(args: argparse.Namespace, detect) -> dict:
+    import tempfile
+
+    from twin.objects import boxes_of
+    from twin.runner import Runner
+    from twin.sources import open_source
+    from twin.stages import Lift
+    from twin.synth import synthesize
+
+    with tempfile.TemporaryDirectory() as tmp:
+        data = synthesize(Path(tmp) / "synth", frames=args.frames, seed=args.synth_seed, preset="kitti",
+                          progress=not args.quiet, cones=True)
+        source = open_source(data / "left", data / "calib.yaml", fps=10.0)
+        Runner(source, Path(tmp) / "run", [detect, Lift()]).run(progress=not args.quiet)
+        frames = [json.loads(p.read_text()) for p in sorted((Path(tmp) / "run" / "frames").glob("*.json"))]
+        truth = [json.loads(p.read_text()) for p in sorted((data / "truth").glob("*.json"))]
+    gt_n = tp = fp = 0
+    errors = []
+    for frame, tr in zip(frames, truth):
+        found = [o for o in frame["objects"] if o["cls"] == "cone"]
+        cones = [o for o in tr["objects"] if o["cls"] == "cone"]
+        tb = boxes_of(cones)
+        counted = np.array([(b[3] - b[1]) >= detect.config.cone_min_height and not o.get("truncated")
+                            for o, b in zip(cones, tb)], bool)
+        pairs, false = match_cones(boxes_of(found), tb, counted, args.iou)
+        gt_n, tp, fp = gt_n + int(counted.sum()), tp + len(pairs), fp + false
+        for d, g in pairs:
+            if found[d].get("center"):
+                r, r_gt = np.hypot(*found[d]["center"][:2]), np.hypot(*cones[g]["center"][:2])
+                errors.append(abs(r - r_gt) / r_gt)
+    return {"layout": "synthetic", "seed": args.synth_seed, "frames": len(frames), "cone_gt": gt_n,
+            "cone_recall": round(tp / gt_n, 4) if gt_n else None,
+            "cone_precision": round(tp / (tp + fp), 4) if tp + fp else None,
+            "cone_fp_per_frame": round(fp / max(len(frames), 1), 4),
+            "cone_range_err_median": round(float(np.median(errors)), 4) if errors else None}
+
+
 def run(args: argparse.Namespace) -> dict:
     from twin.cli import build_stages
 
-    data = Path(args.data_dir)
-    if not data.is_dir():
-        raise InputError(f"no such folder: {data}")
     detect = next(s for s in build_stages("detect", args.set) if s.name == "detect")
     if not detect.config.cones:
         raise InputError("--set detect.cones=false leaves no cones to evaluate")
+    if args.synth_seed is not None:
+        if args.data_dir is not None:
+            raise InputError("give a data folder or --synth-seed, not both")
+        if args.frames < 1:
+            raise InputError("--frames must be at least 1")
+        return run_synthetic(args, detect)
+    if args.data_dir is None:
+        raise InputError("give a data folder or --synth-seed S")
+    data = Path(args.data_dir)
+    if not data.is_dir():
+        raise InputError(f"no such folder: {data}")
     labels = sorted(data.glob("*mono3d*.json"))
     if labels:
         return run_nuscenes(data, labels[0], detect, args.quiet, args.iou)

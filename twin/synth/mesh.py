@@ -337,6 +337,33 @@ def traffic_light_mesh(reach: float) -> Mesh:
     return m.build()
 
 
+CONE = (0.7, 0.17, 0.035)  # m: height, base and tip radius of a traffic cone's body
+CONE_BAND = (0.32, 0.46)  # m: the white retro-reflective band
+
+
+@lru_cache(maxsize=1)
+def cone_mesh() -> Mesh:
+    """A traffic cone at the model origin: a square black base and an eight-sided orange
+    body with a white band."""
+    m = MeshBuilder()
+    m.box(-0.19, 0.19, -0.19, 0.19, 0.0, 0.03, (30, 30, 30), group="body")
+    h, r0, r1 = CONE
+    a = np.arange(9) * 2 * np.pi / 8
+
+    def radius(z: float) -> float:
+        return r0 + (r1 - r0) * (z - 0.03) / (h - 0.03)
+
+    orange, white = (20, 95, 240), (235, 235, 235)  # BGR
+    for z0, z1, colour in ((0.03, CONE_BAND[0], orange), (CONE_BAND[0], CONE_BAND[1], white), (CONE_BAND[1], h, orange)):
+        q0, q1 = radius(z0), radius(z1)
+        for k in range(8):
+            quad = [(q0 * np.cos(a[k]), q0 * np.sin(a[k]), z0), (q0 * np.cos(a[k + 1]), q0 * np.sin(a[k + 1]), z0),
+                    (q1 * np.cos(a[k + 1]), q1 * np.sin(a[k + 1]), z1), (q1 * np.cos(a[k]), q1 * np.sin(a[k]), z1)]
+            m.face(quad, colour, inside=(0.0, 0.0, (z0 + z1) / 2), group="body")
+    m.face([(r1 * np.cos(t), r1 * np.sin(t), h) for t in a[:8]], orange, inside=(0.0, 0.0, 0.0), group="body")
+    return m.build()
+
+
 SIGN_BOTTOM = 2.0  # m, lower edge of the plates
 #: width, height (m) of the plates: the stop octagon, the km/h ring, the US limit plate, the
 #: EU bump triangle (0.9 m side) and the US bump diamond

@@ -47,6 +47,7 @@ KERB_WIDTH = 0.2
 SIDEWALK_WIDTH = 3.0
 LEFT_SHOULDER = 0.6
 PED_D = -6.0
+CONE_D = RIGHT_LINE - 0.45  # a row of cones just right of the ego lane
 SIGN_D = -4.8
 LIGHT_POLE_D = -5.0
 
@@ -262,10 +263,17 @@ class SignSpec:
 
 
 @dataclass(frozen=True)
+class ConeSpec:
+    track_id: int
+    s: float
+    d: float
+
+
+@dataclass(frozen=True)
 class Instance:
     """One actor at one time, placed in the ego frame; what rendering and truth both need."""
 
-    kind: str  # vehicle / person / light / sign
+    kind: str  # vehicle / person / light / sign / cone
     track_id: int
     position: np.ndarray  # model origin (on the ground) in the ego frame
     yaw: float  # heading in the ego frame
@@ -313,11 +321,14 @@ class Scenario:
     in the left lane, 4 bus in the ego lane behind the lead car, 5 car in the far-left lane
     (only on three-lane roads). Roadside furniture repeats every ``BLOCK`` m with ids
     ``100 * (block + 2) + slot``: parked vehicles (slots 0-7), pedestrian (10), speed-limit
-    sign (20), stop sign (21), traffic light (30).
+    sign (20), stop sign (21), traffic light (30) and, with ``cones``, a row of traffic
+    cones at the ego lane's right edge (40-44; drawn from a random stream of their own, so
+    the rest of the world is the same with or without them).
     """
 
-    def __init__(self, seed: int = 0, preset: str = "small"):
+    def __init__(self, seed: int = 0, preset: str = "small", cones: bool = False):
         self.seed = int(seed)
+        self.cones = bool(cones)
         self.preset = get_preset(preset)
         self.calibration = calibration(self.preset)
         self.camera = self.calibration.camera
@@ -399,6 +410,12 @@ class Scenario:
                                     PED_D + rng.uniform(-0.4, 0.4), float(speed), t_ref,
                                     float(rng.uniform(1.62, 1.86)), (shirt, trousers, skin, hair),
                                     float(rng.random())))
+        if self.cones:
+            crng = np.random.default_rng([_entropy(self.seed), 3, b + (1 << 20)])
+            start = base + (26.0 if b == 0 else crng.uniform(24.0, 46.0))
+            gap = crng.uniform(2.5, 4.0)
+            for j in range(int(crng.integers(3, 6))):
+                items.append(ConeSpec(tid + 40 + j, start + j * gap, CONE_D + crng.uniform(-0.15, 0.15)))
         out = tuple(items)
         if len(self._blocks) > 16:
             self._blocks.pop(next(iter(self._blocks)))
@@ -498,6 +515,13 @@ class Scenario:
                 return None
             return Instance("sign", spec.track_id, pose[0], pose[1], meshes.sign_mesh(spec.kind, spec.value, spec.unit),
                             info=dict(kind=spec.kind, value=spec.value, unit=spec.unit))
+        if isinstance(spec, ConeSpec):
+            pose = self._pose(spec.s, spec.d, s_e)
+            if pose is None:
+                return None
+            return Instance("cone", spec.track_id, pose[0], pose[1], meshes.cone_mesh(),
+                            info=dict(cls="cone", subclass="traffic_cone", speed=0.0, motion="parked",
+                                      brake="unknown", indicator="unknown"))
         raise TypeError(spec)
 
     # -- truth -------------------------------------------------------------------
@@ -539,7 +563,7 @@ class Scenario:
                 raw = meshes.figure_box(inst, cam)
                 lo, hi = meshes.figure_bounds(inst)
             else:
-                group = {"vehicle": "body", "light": "housing", "sign": "plate"}[inst.kind]
+                group = {"vehicle": "body", "cone": "body", "light": "housing", "sign": "plate"}[inst.kind]
                 raw = meshes.mesh_box(inst.mesh, inst, cam, group)
                 lo, hi = inst.mesh.bounds(group)
             if raw is None or (visible is not None and visible.get(inst.track_id, 0) < MIN_VISIBLE_PX):
@@ -556,7 +580,7 @@ class Scenario:
             b2d = schema.Box2D(x1=_r(box[0], 3), y1=_r(box[1], 3), x2=_r(box[2], 3), y2=_r(box[3], 3))
             pos = [_r(v, 4) for v in center]
             info = inst.info
-            if inst.kind in ("vehicle", "person"):
+            if inst.kind in ("vehicle", "person", "cone"):
                 size = hi - lo
                 speed = info["speed"]
                 vel = [speed * math.cos(inst.yaw), speed * math.sin(inst.yaw), 0.0]
