@@ -8,7 +8,9 @@ paint every cone shares (:func:`find_cones`):
    road lie elsewhere; the hazy orange of a distant cone keeps its hue while its chroma
    falls), and not dark;
 2. **parts** joined: the white retro-reflective band splits a cone's paint into a top and a
-   bottom part; parts stacked in one column, the gap under a part's height, are one cone;
+   bottom part; parts stacked in one column, the gap under a part's height, are one cone.
+   Seen along a row, cones overlap and their paint merges: a wide blob that is no cone is
+   split at its tips (:func:`split_row`);
 3. **shape**: taller than wide (1.1-4.5), the top quarter's painted width at most 0.85 of
    the bottom quarter's (a cone narrows, a vest or a sign does not), a fill of 0.25-0.85
    of its box;
@@ -92,6 +94,41 @@ def horizon_row(camera: Camera) -> float:
     return float(camera.intrinsics.fy * d[1] / d[2] + camera.intrinsics.cy)
 
 
+def split_row(mask: np.ndarray, min_height: float) -> list[tuple[int, int, int, int]]:
+    """Boxes ``(x1, y1, x2, y2)`` in ``mask`` ``(h, w)`` of the cones of a row whose paint
+    merged into one blob (seen along the row, each cone overlaps the next): each cone's tip
+    is the highest paint of its columns; from the highest tip down, a cone spans its tip's
+    column to the paint's bottom there and 0.3 of that height either side, and the next tip
+    is sought outside it. A tip counts where the paint's top falls by a quarter of its
+    height between it and a neighbouring tip (a wall's uneven top edge has no such dips)."""
+    cols = mask.any(axis=0)
+    top = np.where(cols, mask.argmax(axis=0), mask.shape[0])
+    bottom = np.where(cols, mask.shape[0] - mask[::-1].argmax(axis=0), 0)
+    free = cols.copy()
+    tips = []
+    while free.any():
+        c = int(np.argmin(np.where(free, top, mask.shape[0] + 1)))
+        end = c
+        while end + 1 < len(top) and free[end + 1] and top[end + 1] == top[c]:
+            end += 1
+        c = (c + end) // 2  # the middle of a flat tip
+        h = int(bottom[c] - top[c])
+        half = max(int(round(0.3 * h)), 1)
+        free[max(c - half, 0):c + half + 1] = False
+        if h >= min_height:
+            tips.append((c, h, half))
+    tips.sort()
+    out = []
+    for k, (c, h, half) in enumerate(tips):
+        # a tip, not a bump on a wall: the paint's top falls by a quarter of the height
+        # between it and a neighbouring tip
+        valleys = [top[min(c, c2):max(c, c2) + 1].max() - max(top[c], top[c2]) for c2, _, _ in
+                   (tips[j] for j in (k - 1, k + 1) if 0 <= j < len(tips))]
+        if valleys and max(valleys) >= 0.25 * h:
+            out.append((max(c - half, 0), int(top[c]), min(c + half + 1, mask.shape[1]), int(bottom[c])))
+    return out
+
+
 def stands_alone(lab: np.ndarray, mask: np.ndarray, box: np.ndarray, max_ring: float = 0.08,
                  min_contrast: float = 10.0, paint_in: np.ndarray | None = None) -> bool:
     """Whether the paint in ``box`` (x1 y1 x2 y2 px) is a blob alone: little paint of
@@ -134,10 +171,17 @@ def find_cones(image_bgr: np.ndarray, camera: Camera | None = None, min_height: 
         x2, y2 = (parts[g, 0] + parts[g, 2]).max(), (parts[g, 1] + parts[g, 3]).max()
         if y2 - y1 < min_height:
             continue
-        ok, score = cone_shape(np.isin(labels[int(y1):int(y2), int(x1):int(x2)], keep[g]))
+        blob = np.isin(labels[int(y1):int(y2), int(x1):int(x2)], keep[g])
+        ok, score = cone_shape(blob)
         if ok:
             shaped.append((np.array([x1, y1, x2, y2]), 0.5 + 0.5 * score))
             ids.extend(keep[g])
+            continue
+        for a, b, c, d in split_row(blob, min_height) if blob.shape[1] >= 0.6 * blob.shape[0] else ():
+            ok, score = cone_shape(blob[b:d, a:c])
+            if ok:
+                shaped.append((np.array([x1 + a, y1 + b, x1 + c, y1 + d], np.float64), 0.5 + 0.5 * score))
+                ids.extend(keep[g])
     # a row of cones: a neighbour in the ring is no paint around this one
     lone = mask & ~np.isin(labels, ids) if shaped else mask
     alone = [(b, sc) for b, sc in shaped if stands_alone(lab, lone, b, paint_in=mask)]

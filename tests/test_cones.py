@@ -140,3 +140,19 @@ def test_eval_roadside_on_a_synthetic_sequence():
     m = json.loads(res.stdout.strip().splitlines()[-1])
     assert m["layout"] == "synthetic" and m["cone_gt"] > 20
     assert m["cone_recall"] >= 0.4 and m["cone_precision"] >= 0.9 and m["cone_range_err_median"] < 0.05
+
+
+def test_a_row_of_overlapping_cones_splits_at_its_tips_and_a_wall_does_not():
+    from twin.stages.cone_proposals import split_row
+
+    row = np.zeros((40, 60), bool)
+    for cx in (12, 30, 48):  # three cones 40 px tall, bases touching
+        for y in range(40):
+            half = 2 + int(0.25 * y)
+            row[y, max(cx - half, 0):cx + half + 1] = True
+    boxes = split_row(row, 10)
+    assert len(boxes) == 3 and sorted(round((a + c) / 2) for a, _, c, _ in boxes) == [12, 30, 48]
+    wall = np.zeros((40, 60), bool)
+    wall[3:, :] = True
+    wall[:6, 20:24] = True  # a bump on its top edge
+    assert split_row(wall, 10) == []

@@ -16,8 +16,9 @@ cone called is counted false: ``cone_fp_per_frame`` and ``cones``.
 
 **Synthetic** (``--synth-seed S``): a ``twin synth --cones`` sequence (``--frames``, KITTI
 preset) runs through the detect and lift stages as a video; the truth's cones at least the
-stage's ``cone_min_height`` tall and not cut by the image border count, a cone called on a
-smaller or cut one is neither found nor false. Same keys as nuScenes.
+stage's ``cone_min_height`` tall, not cut by the image border and at least half seen past
+nearer objects (their neighbours in the row included; the tracking evaluation's rule)
+count, a cone called on another one is neither found nor false. Same keys as nuScenes.
 """
 
 from __future__ import annotations
@@ -150,6 +151,7 @@ def run_synthetic(args: argparse.Namespace, detect) -> dict:
     from twin.objects import boxes_of
     from twin.runner import Runner
     from twin.sources import open_source
+    from twin.eval.tracking import visible_share
     from twin.stages import Lift
     from twin.synth import synthesize
 
@@ -164,10 +166,13 @@ def run_synthetic(args: argparse.Namespace, detect) -> dict:
     errors = []
     for frame, tr in zip(frames, truth):
         found = [o for o in frame["objects"] if o["cls"] == "cone"]
-        cones = [o for o in tr["objects"] if o["cls"] == "cone"]
+        every = [o for o in tr["objects"] if o.get("box") and o.get("center")]
+        seen = visible_share(boxes_of(every), np.array([np.hypot(*o["center"][:2]) for o in every]))
+        cones = [o for o in every if o["cls"] == "cone"]
+        seen = seen[[o["cls"] == "cone" for o in every]]
         tb = boxes_of(cones)
-        counted = np.array([(b[3] - b[1]) >= detect.config.cone_min_height and not o.get("truncated")
-                            for o, b in zip(cones, tb)], bool)
+        counted = np.array([(b[3] - b[1]) >= detect.config.cone_min_height and not o.get("truncated") and v >= 0.5
+                            for o, b, v in zip(cones, tb, seen)], bool)
         pairs, false = match_cones(boxes_of(found), tb, counted, args.iou)
         gt_n, tp, fp = gt_n + int(counted.sum()), tp + len(pairs), fp + false
         for d, g in pairs:
