@@ -30,7 +30,6 @@ from __future__ import annotations
 import argparse
 import base64
 import json
-import platform
 import tempfile
 from pathlib import Path
 
@@ -121,51 +120,25 @@ def rename_and_check(raw_onnx: Path, model_json: Path, out_onnx: Path) -> None:
     graph.node.extend(kept)
     del graph.initializer[:]
     graph.initializer.extend(inits)
-    rename = {graph.input[0].name: "image", graph.output[0].name: "detections"}
-    for node in graph.node:
-        for i, name in enumerate(node.input):
-            node.input[i] = rename.get(name, name)
-        for i, name in enumerate(node.output):
-            node.output[i] = rename.get(name, name)
-    for vi in list(graph.input) + list(graph.output):
-        vi.name = rename.get(vi.name, vi.name)
+    ex.rename_tensors(graph, {graph.input[0].name: "image", graph.output[0].name: "detections"})
     ex.canonicalise(graph)
-    graph.name = "centernet_mobilenetv3_512_coco80"
-    graph.doc_string = f"converted from {MODEL_JSON[len('package/'):]} by tf2onnx"
-    model.doc_string = (f"MobileNetV3 CenterNet 512x512 COCO-80, TF.js graph model from npm "
-                        f"{ex.PACKAGE}@{ex.PACKAGE_VERSION} (MIT, Vladimir Mandic), converted with tf2onnx")
-    del model.metadata_props[:]
-    for key, value in [("source", f"npm:{ex.PACKAGE}@{ex.PACKAGE_VERSION}/{MODEL_JSON[len('package/'):]}"),
-                       ("license", "MIT (Vladimir Mandic)"),
-                       ("input_layout", "NHWC RGB, pixels 0..255"),
-                       ("classes", "COCO-80, see centernet-mbv3.json")]:
-        prop = model.metadata_props.add()
-        prop.key, prop.value = key, value
-    onnx.checker.check_model(model)
-    onnx.save(model, str(out_onnx))
+    ex.finish(model, "centernet_mobilenetv3_512_coco80", MODEL_JSON,
+              f"MobileNetV3 CenterNet 512x512 COCO-80, TF.js graph model from npm "
+              f"{ex.PACKAGE}@{ex.PACKAGE_VERSION} (MIT, Vladimir Mandic), converted with tf2onnx",
+              [("source", f"npm:{ex.PACKAGE}@{ex.PACKAGE_VERSION}/{MODEL_JSON[len('package/'):]}"),
+               ("license", "MIT (Vladimir Mandic)"),
+               ("input_layout", "NHWC RGB, pixels 0..255"),
+               ("classes", "COCO-80, see centernet-mbv3.json")], out_onnx)
 
 
 def write_provenance(tgz: Path, files: dict[str, Path]) -> dict:
-    import google.protobuf
-    import numpy
-    import onnx
-    import tensorflow as tf
-    import tf2onnx
-
     model_meta = json.loads(files[MODEL_JSON].read_text())
     prov = {
         "model": "MobileNetV3 CenterNet (512x512, COCO-80)",
         "onnx_file": OUT_ONNX.name,
         "onnx_sha256": ex.sha256_file(OUT_ONNX),
         "onnx_size_bytes": OUT_ONNX.stat().st_size,
-        "source": {
-            "registry": "npm", "package": ex.PACKAGE, "version": ex.PACKAGE_VERSION,
-            "fetch": f"npm pack {ex.PACKAGE}@{ex.PACKAGE_VERSION}", "tarball": tgz.name,
-            "tarball_sha256": ex.sha256_file(tgz),
-            "files": {name[len("package/"):]: ex.sha256_file(files[name]) for name in (MODEL_JSON, MODEL_BIN)},
-            "tfjs_generatedBy": model_meta.get("generatedBy"),
-            "tfjs_convertedBy": model_meta.get("convertedBy"),
-        },
+        "source": ex.source_provenance(tgz, files, MODEL_JSON, MODEL_BIN),
         "license": {
             "package": "MIT",
             "package_copyright": files[ex.LICENSE_FILE].read_text().splitlines()[2].strip(),
@@ -174,12 +147,8 @@ def write_provenance(tgz: Path, files: dict[str, Path]) -> dict:
             "note": ("the npm package carries only its MIT LICENSE; the upstream network's own terms "
                      "are those of the repository its generatedBy field names"),
         },
-        "conversion": {
-            "tool": "tf2onnx --tfjs, after split_fused_ops", "tf2onnx": tf2onnx.__version__,
-            "tensorflow-cpu": tf.__version__, "onnx": onnx.__version__, "numpy": numpy.__version__,
-            "protobuf": google.protobuf.__version__, "python": platform.python_version(),
-            "opset": ex.OPSET, "script": "assets/models/export_centernet.py",
-        },
+        "conversion": ex.conversion_provenance("tf2onnx --tfjs, after split_fused_ops",
+                                               "assets/models/export_centernet.py"),
         "input": {"name": "image", "shape": [1, INPUT_SIZE, INPUT_SIZE, 3], "dtype": "float32",
                   "layout": "NHWC", "channel_order": "RGB", "normalisation": "none, pixels 0..255",
                   "resize": "plain resize of the crop to 512x512"},

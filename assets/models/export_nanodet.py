@@ -242,6 +242,57 @@ def canonicalise(graph) -> None:
     del graph.value_info[:]
 
 
+def rename_tensors(graph, rename: dict[str, str]) -> None:
+    """Rename the graph's tensors (node inputs and outputs, graph inputs and outputs) by ``rename``."""
+    for node in graph.node:
+        for i, name in enumerate(node.input):
+            node.input[i] = rename.get(name, name)
+        for i, name in enumerate(node.output):
+            node.output[i] = rename.get(name, name)
+    for vi in list(graph.input) + list(graph.output):
+        vi.name = rename.get(vi.name, vi.name)
+
+
+def finish(model, graph_name: str, model_json: str, model_doc: str, props: list[tuple[str, str]],
+           out_onnx: Path) -> None:
+    """Name and document an exported model (replacing tf2onnx's "converted from <temporary
+    path>", so the file is reproducible), set its metadata, check it and save it."""
+    import onnx
+
+    model.graph.name = graph_name
+    model.graph.doc_string = f"converted from {model_json[len('package/'):]} by tf2onnx"
+    model.doc_string = model_doc
+    del model.metadata_props[:]
+    for key, value in props:
+        prop = model.metadata_props.add()
+        prop.key, prop.value = key, value
+    onnx.checker.check_model(model)
+    onnx.save(model, str(out_onnx))
+
+
+def source_provenance(tgz: Path, files: dict[str, Path], model_json: str, model_bin: str, **extra) -> dict:
+    """The provenance's ``source`` part: the npm package, its tarball and the model's files."""
+    meta = json.loads(files[model_json].read_text())
+    return {"registry": "npm", "package": PACKAGE, "version": PACKAGE_VERSION,
+            "fetch": f"npm pack {PACKAGE}@{PACKAGE_VERSION}", "tarball": tgz.name,
+            "tarball_sha256": sha256_file(tgz),
+            "files": {name[len("package/"):]: sha256_file(files[name]) for name in (model_json, model_bin)},
+            "tfjs_generatedBy": meta.get("generatedBy"), "tfjs_convertedBy": meta.get("convertedBy"), **extra}
+
+
+def conversion_provenance(tool: str, script: str, **extra) -> dict:
+    """The provenance's ``conversion`` part: the tool and the versions it ran with."""
+    import google.protobuf
+    import numpy
+    import onnx
+    import tensorflow as tf
+    import tf2onnx
+
+    return {"tool": tool, "tf2onnx": tf2onnx.__version__, "tensorflow-cpu": tf.__version__,
+            "onnx": onnx.__version__, "numpy": numpy.__version__, "protobuf": google.protobuf.__version__,
+            "python": platform.python_version(), "opset": OPSET, **extra, "script": script}
+
+
 def rename_and_check(raw_onnx: Path, model_json: Path, out_onnx: Path) -> tuple[dict, list[dict]]:
     """Give the graph stable names and static shapes; returns (input spec, output specs)."""
     import onnx
@@ -266,15 +317,7 @@ def rename_and_check(raw_onnx: Path, model_json: Path, out_onnx: Path) -> tuple[
     if len(set(rename.values())) != len(rename):
         raise SystemExit(f"ambiguous output renaming {rename}")
 
-    for node in graph.node:
-        for i, name in enumerate(node.input):
-            if name in rename:
-                node.input[i] = rename[name]
-        for i, name in enumerate(node.output):
-            if name in rename:
-                node.output[i] = rename[name]
-    for vi in list(graph.input) + list(graph.output):
-        vi.name = rename.get(vi.name, vi.name)
+    rename_tensors(graph, rename)
 
     order = [f"{k}_s{s}" for s in STRIDES for k in ("cls", "box")]
     outputs = sorted(graph.output, key=lambda o: order.index(o.name))
@@ -285,23 +328,13 @@ def rename_and_check(raw_onnx: Path, model_json: Path, out_onnx: Path) -> tuple[
     graph.output.extend(copies)
 
     canonicalise(graph)
-    graph.name = "nanodet_m_416_coco80"
-    # tf2onnx writes "converted from <temporary path>" here: replace it for a reproducible file.
-    graph.doc_string = f"converted from {MODEL_JSON[len('package/'):]} by tf2onnx"
-    model.doc_string = ("NanoDet-m 416x416 COCO-80 (RangiLyu/nanodet, Apache-2.0), TF.js graph model "
-                        f"from npm {PACKAGE}@{PACKAGE_VERSION} (MIT, Vladimir Mandic), "
-                        "converted with tf2onnx")
-    del model.metadata_props[:]
-    for key, value in [("source", f"npm:{PACKAGE}@{PACKAGE_VERSION}/{MODEL_JSON[len('package/'):]}"),
-                       ("license", "MIT (packaging/conversion, Vladimir Mandic); "
-                                   "network: NanoDet, Apache-2.0 (RangiLyu)"),
-                       ("input_layout", "NCHW BGR, (pixel - mean) / std"),
-                       ("classes", "COCO-80, see nanodet-m.json")]:
-        prop = model.metadata_props.add()
-        prop.key, prop.value = key, value
-
-    onnx.checker.check_model(model)
-    onnx.save(model, str(out_onnx))
+    finish(model, "nanodet_m_416_coco80", MODEL_JSON,
+           "NanoDet-m 416x416 COCO-80 (RangiLyu/nanodet, Apache-2.0), TF.js graph model "
+           f"from npm {PACKAGE}@{PACKAGE_VERSION} (MIT, Vladimir Mandic), converted with tf2onnx",
+           [("source", f"npm:{PACKAGE}@{PACKAGE_VERSION}/{MODEL_JSON[len('package/'):]}"),
+            ("license", "MIT (packaging/conversion, Vladimir Mandic); network: NanoDet, Apache-2.0 (RangiLyu)"),
+            ("input_layout", "NCHW BGR, (pixel - mean) / std"),
+            ("classes", "COCO-80, see nanodet-m.json")], out_onnx)
 
     inp = graph.input[0]
     input_spec = {"name": inp.name, "shape": _dims(inp), "dtype": "float32"}
@@ -323,31 +356,14 @@ def rename_and_check(raw_onnx: Path, model_json: Path, out_onnx: Path) -> tuple[
 
 def write_provenance(tgz: Path, files: dict[str, Path], input_spec: dict,
                      output_specs: list[dict]) -> dict:
-    import onnx
-    import tensorflow as tf
-    import tf2onnx
-    import google.protobuf
-
     license_text = files[LICENSE_FILE].read_text()
-    model_meta = json.loads(files[MODEL_JSON].read_text())
     prov = {
         "model": "NanoDet-m (416x416, COCO-80)",
         "onnx_file": OUT_ONNX.name,
         "onnx_sha256": sha256_file(OUT_ONNX),
         "onnx_size_bytes": OUT_ONNX.stat().st_size,
-        "source": {
-            "registry": "npm",
-            "package": PACKAGE,
-            "version": PACKAGE_VERSION,
-            "fetch": f"npm pack {PACKAGE}@{PACKAGE_VERSION}",
-            "tarball": tgz.name,
-            "tarball_sha256": sha256_file(tgz),
-            "files": {name[len("package/"):]: sha256_file(files[name])
-                      for name in (MODEL_JSON, MODEL_BIN)},
-            "tfjs_generatedBy": model_meta.get("generatedBy"),
-            "tfjs_convertedBy": model_meta.get("convertedBy"),
-            "weights_storage": "float16 in nanodet.bin, float32 in the ONNX",
-        },
+        "source": source_provenance(tgz, files, MODEL_JSON, MODEL_BIN,
+                                    weights_storage="float16 in nanodet.bin, float32 in the ONNX"),
         "license": {
             "package": "MIT",
             "package_copyright": license_text.splitlines()[2].strip(),
@@ -357,19 +373,9 @@ def write_provenance(tgz: Path, files: dict[str, Path], input_spec: dict,
                      "the upstream network comes from the model's generatedBy field and the "
                      "upstream repository"),
         },
-        "conversion": {
-            "tool": "tf2onnx --tfjs",
-            "tf2onnx": tf2onnx.__version__,
-            "tensorflow-cpu": tf.__version__,
-            "onnx": onnx.__version__,
-            "numpy": numpy.__version__,
-            "protobuf": google.protobuf.__version__,
-            "python": platform.python_version(),
-            "opset": OPSET,
-            "numpy_product_alias": True,
-            "renamed": "input_1:0 -> image; Identity*:0 -> cls_s{8,16,32} / box_s{8,16,32}",
-            "script": "assets/models/export_nanodet.py",
-        },
+        "conversion": conversion_provenance(
+            "tf2onnx --tfjs", "assets/models/export_nanodet.py", numpy_product_alias=True,
+            renamed="input_1:0 -> image; Identity*:0 -> cls_s{8,16,32} / box_s{8,16,32}"),
         "input": {
             **input_spec,
             "layout": "NCHW",
