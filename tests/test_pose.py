@@ -162,3 +162,16 @@ def test_a_person_with_a_known_pose_is_drawn_as_its_skeleton_not_the_stock_mesh(
     assert not posed(Object(**person, keypoints=joints[:4]))  # a head alone: the mesh stays
     unsure = [j | {"score": 0.2} for j in joints]
     assert not posed(Object(**person, keypoints=unsure)) and not posed(Object(**person))
+
+
+def test_eval_pose_on_a_synthetic_sequence_in_2d_and_3d():
+    res = subprocess.run([sys.executable, "-m", "twin", "eval", "pose", "--synth-seed", "0", "--frames", "40",
+                          "--min-height", "48", "--boxes", "detector", "--quiet"],
+                         capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr
+    m = json.loads(res.stdout.strip().splitlines()[-1])
+    assert m["data"] == "synthetic" and m["people"] >= 10
+    assert m["pck_0_5"] >= 0.8  # measured 0.93
+    assert m["xyz_err_rel_median"] < 0.06 and m["ankle_z_err_median"] < 0.15  # the feet on the road
+    res = subprocess.run([sys.executable, "-m", "twin", "eval", "pose"], capture_output=True, text=True, timeout=60)
+    assert res.returncode != 0 and "--synth-seed" in res.stderr and "Traceback" not in res.stderr

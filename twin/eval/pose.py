@@ -18,6 +18,14 @@ Metrics:
   COCO's sigmas; CrowdPose's people on the names shared with COCO). A pose's score is the
   mean of its keypoint scores, times the box's score with the detector.
 - ``people``, ``keypoints``, ``ms_per_person`` (the network and its crop).
+
+**Synthetic** (``--synth-seed S``): a ``twin synth`` sequence (``--frames``, KITTI preset)
+with exact 2D and 3D keypoints runs through the detect (or, with ``--boxes gt``, the
+truth's boxes replayed), lift and pose stages as a video. People at least ``--min-height``
+tall, not cut by the image border and at least half seen past nearer objects count;
+``pck_0_5`` as above, and in 3D: ``xyz_err_median`` (m) and ``xyz_err_rel_median`` (over
+the person's range) of the lifted keypoints, ``ankle_z_err_median`` (m, the feet's height
+against the truth's).
 """
 
 from __future__ import annotations
@@ -40,7 +48,10 @@ HELP = "pedestrian keypoints on COCO-style keypoint JSON (pck_0_5, COCO keypoint
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("data_dir", help="folder with COCO keypoint JSON files and their images")
+    p.add_argument("data_dir", nargs="?", help="folder with COCO keypoint JSON files and their images; "
+                   "omit with --synth-seed")
+    p.add_argument("--synth-seed", type=int, help="evaluate on a synthetic sequence of this seed")
+    p.add_argument("--frames", type=int, default=90, help="synthetic: frames (default: %(default)s)")
     p.add_argument("--boxes", choices=("gt", "detector"), default="gt",
                    help="pose the labelled person boxes (default) or the detect stage's")
     p.add_argument("--min-height", type=float, default=80.0,
@@ -130,12 +141,79 @@ def oks_ap(coco_gt: dict, results: list[dict]) -> tuple[float | None, float | No
     return round(float(ev.stats[0]), 4), round(float(ev.stats[1]), 4)
 
 
+def run_synthetic(args: argparse.Namespace) -> dict:
+    import tempfile
+
+    from twin.cli import build_stages
+    from twin.eval.tracking import visible_share
+    from twin.objects import boxes_of
+    from twin.runner import Runner
+    from twin.sources import open_source
+    from twin.synth import synthesize
+
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        data = synthesize(tmp / "synth", frames=args.frames, seed=args.synth_seed, preset="kitti",
+                          progress=not args.quiet)
+        truth = [json.loads(p.read_text()) for p in sorted((data / "truth").glob("*.json"))]
+        sets = list(args.set)
+        if args.boxes == "gt":  # the truth's boxes replayed as the detector's
+            lines = [json.dumps({"frame": i, "cls": o["cls"], "score": 1.0, "box": [o["box"][k] for k in
+                                                                                    ("x1", "y1", "x2", "y2")]})
+                     for i, t in enumerate(truth) for o in t["objects"] if o.get("box")]
+            (tmp / "boxes.jsonl").write_text("\n".join(lines) + "\n")
+            sets += ["detect.backend=files", f"detect.boxes={tmp / 'boxes.jsonl'}"]
+        stages = build_stages("detect,lift,pose", sets)
+        Runner(open_source(data / "left", data / "calib.yaml", fps=10.0), tmp / "run", stages).run(
+            progress=not args.quiet)
+        frames = [json.loads(p.read_text()) for p in sorted((tmp / "run" / "frames").glob("*.json"))]
+    total = hits = people = 0
+    err, rel, ankle = [], [], []
+    for frame, t in zip(frames, truth):
+        every = [o for o in t["objects"] if o.get("box") and o.get("center")]
+        seen = visible_share(boxes_of(every), np.array([np.hypot(*o["center"][:2]) for o in every]))
+        gts = [o for o, v in zip(every, seen) if o["cls"] == "person" and o.get("keypoints") and v >= 0.5
+               and not o.get("truncated") and o["box"]["y2"] - o["box"]["y1"] >= args.min_height]
+        found = [o for o in frame["objects"] if o["cls"] == "person" and o.get("box")]
+        which = match_people(boxes_of(gts), boxes_of(found))
+        for g, d in zip(gts, which):
+            kp = {k["name"]: k for k in (found[d].get("keypoints") or [])} if d >= 0 else {}
+            diag = float(np.hypot(g["box"]["x2"] - g["box"]["x1"], g["box"]["y2"] - g["box"]["y1"]))
+            rng = float(np.hypot(*g["center"][:2]))
+            people += 1
+            for k in g["keypoints"]:
+                total += 1
+                p = kp.get(k["name"])
+                if p is None:
+                    continue
+                hits += int(np.hypot(p["uv"][0] - k["uv"][0], p["uv"][1] - k["uv"][1]) <= 0.1 * diag)
+                if p.get("xyz") is not None and k.get("xyz") is not None:
+                    e = float(np.linalg.norm(np.subtract(p["xyz"], k["xyz"])))
+                    err.append(e)
+                    rel.append(e / rng)
+                    if k["name"] in ("left_ankle", "right_ankle"):
+                        ankle.append(abs(p["xyz"][2] - k["xyz"][2]))
+    med = lambda v: round(float(np.median(v)), 4) if v else None  # noqa: E731
+    return {"data": "synthetic", "seed": args.synth_seed, "frames": len(frames), "boxes": args.boxes,
+            "min_height": args.min_height, "people": people, "keypoints": total,
+            "pck_0_5": round(hits / total, 4) if total else None, "pck_rule": "within 0.1 of the labelled box diagonal",
+            "xyz_err_median": med(err), "xyz_err_rel_median": med(rel), "ankle_z_err_median": med(ankle)}
+
+
 def run(args: argparse.Namespace) -> dict:
     from tqdm import tqdm
 
     from twin.cli import build_stages
     from twin.stages.pose import pose_people
 
+    if args.synth_seed is not None:
+        if args.data_dir is not None:
+            raise InputError("give a data folder or --synth-seed, not both")
+        if args.frames < 1:
+            raise InputError("--frames must be at least 1")
+        return run_synthetic(args)
+    if args.data_dir is None:
+        raise InputError("give a data folder or --synth-seed S")
     data = Path(args.data_dir)
     if not data.is_dir():
         raise InputError(f"no such folder: {data}")
