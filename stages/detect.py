@@ -237,11 +237,13 @@ def to_scene(det: Objects, width: int, height: int, margin: float = 2.0) -> dict
     return {"objects": objects, "traffic_lights": lights}
 
 
-def with_cones(det: Objects, image: np.ndarray, camera: Camera | None, min_height: float) -> Objects:
-    """``det`` and the traffic cones of ``image`` (:func:`stages.cone_proposals.find_cones`)
-    that are no part of a found object: not half inside any box (a vehicle's amber or red
-    lamp, a worker's orange vest), not overlapping one by IoU 0.3."""
-    boxes, scores = find_cones(image, camera, min_height)
+def with_cones(det: Objects, image: np.ndarray, camera: Camera | None, min_height: float,
+               found: tuple[np.ndarray, np.ndarray] | None = None) -> Objects:
+    """``det`` and the traffic cones of ``image`` (:func:`stages.cone_proposals.find_cones`,
+    or ``found`` where they were found ahead) that are no part of a found object: not half
+    inside any box (a vehicle's amber or red lamp, a worker's orange vest), not overlapping
+    one by IoU 0.3."""
+    boxes, scores = found if found is not None else find_cones(image, camera, min_height)
     keep = np.ones(len(boxes), bool)
     if len(boxes) and len(det):
         keep &= (box_containment(boxes, det.xyxy).max(axis=1) < 0.5) & (box_iou(boxes, det.xyxy).max(axis=1) < 0.3)
@@ -385,12 +387,16 @@ class Detect(Stage):
                                         iou=c.iou)
         return Objects.create(boxes, scores, [COCO_TO_TWIN.get(net.class_names[i], "other") for i in ids.tolist()])
 
-    def prefetch(self, frame) -> Objects | None:
-        """The network's boxes, which need the image alone (the runner's second thread runs
-        the network on the next frame while this one is made)."""
-        if self._files is not None or self._skips(frame.index):
+    def prefetch(self, frame) -> dict | None:
+        """What needs the image alone (the runner's second thread makes it for the next frame
+        while this one is made): the network's boxes (``raw``; None on a frame the networks
+        skip) and the paint's cones (``cones``: boxes, scores)."""
+        if self._files is not None:
             return None
-        return self._raw(frame.image, 0 < self.config.geometry_score < self.config.score_threshold)
+        c = self.config
+        second = 0 < c.geometry_score < c.score_threshold
+        return {"raw": None if self._skips(frame.index) else self._raw(frame.image, second),
+                "cones": find_cones(frame.image, frame.calib.camera, c.cone_min_height) if c.cones else None}
 
     def _skips(self, index: int) -> bool:
         """Whether frame ``index`` of a video is one the networks skip (``every``)."""
@@ -460,7 +466,7 @@ class Detect(Stage):
             det, refused = Objects.empty(), self._memory.get("refused") or {}
         else:
             det, refused = self.find(ctx.frame.image, ctx.calib.camera, self._memory if video else None,
-                                     raw=ctx.prefetched)
+                                     raw=(ctx.prefetched or {}).get("raw"))
         h = det.xyxy[:, 3] - det.xyxy[:, 1]
         det = det[(h >= c.min_height) & (c.keep_other | (det.cls != "other"))]
         if self._files is None and c.carry and not ctx.frame.still:
@@ -470,7 +476,8 @@ class Detect(Stage):
                                       c.carry_decay)
             self._memory["refused"] = refused
         if self._files is None and c.cones:  # after the carried boxes: their lamps are no cones either
-            det = with_cones(det, ctx.frame.image, ctx.calib.camera, c.cone_min_height)
+            det = with_cones(det, ctx.frame.image, ctx.calib.camera, c.cone_min_height,
+                             (ctx.prefetched or {}).get("cones"))
         scene = to_scene(det, k.width, k.height)
         stops = det[det.cls == "stop_sign"]
         ctx.provide("coco_signs", stops)
