@@ -1,7 +1,7 @@
 """Pipeline stages. Each module holds one stage: a dataclass config and a small class
 over pure functions (see :mod:`twin.stage`); the other modules here (``box_carry``, ``box_depth``,
-``box_flow``, ``draw``, ``lamp_signals``, ``lanes_geometry``, ``detectors``) are their
-helpers and hold no stage. ``STAGES`` lists the stages by name, in a sensible default order (the runner
+``box_flow``, ``cone_proposals``, ``draw``, ``lamp_signals``, ``lanes_geometry``, ``road_align``,
+``sign_proposals``, ``detectors``) are their helpers and hold no stage. ``STAGES`` lists the stages by name, in a sensible default order (the runner
 sorts them by what they declare anyway)."""
 
 from __future__ import annotations
