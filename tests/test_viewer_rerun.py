@@ -125,7 +125,15 @@ def test_objects_batched_by_class(recording, run_dir):
     assert len(poses["InstancePoses3D:translations"]) == len(cars)
     people = rows["/world/ego/objects/person"][FRAMES - 1]
     assert len(people["Boxes3D:centers"]) == 2
-    assert len(rows["/world/ego/skeletons"][FRAMES - 1]["LineStrips3D:strips"]) >= 2 * 12
+    for k in (0, 1):  # each person an entity of keypoints, which the annotation context connects
+        joints = rows[f"/world/ego/skeletons/{k}"][FRAMES - 1]
+        assert len(joints["Points3D:positions"]) >= 12 and set(joints["Points3D:class_ids"]) == {0}
+        assert len(set(joints["Points3D:keypoint_ids"])) == len(joints["Points3D:keypoint_ids"])
+        assert len(rows[f"/world/ego/camera/image/skeletons/{k}"][FRAMES - 1]["Points2D:positions"]) >= 12
+    (person,) = static["/world/ego"]["AnnotationContext:context"][0]
+    assert person["class_description"]["info"]["label"] == "person"
+    assert len(person["class_description"]["keypoint_connections"]) == 19
+    assert len(person["class_description"]["keypoint_annotations"]) == 17
     # both people's poses are known: drawn as skeletons, the stock mesh hidden (one zero-scale pose)
     assert rows["/world/ego/meshes/person"][FRAMES - 1]["InstancePoses3D:scales"] == [[0.0, 0.0, 0.0]]
     moving = [o for o in last.objects if o.motion == "moving"]

@@ -21,7 +21,8 @@ Entity tree (Z-up world = the ego frame of the first frame; timelines ``frame`` 
     world/ego/meshes/sign_KIND              sign meshes, + poses
     world/ego/velocity                      Arrows3D of moving objects (where they are in 1 s)
     world/ego/lamps                         lit brake lamps / blinking indicators (cubes)
-    world/ego/skeletons[/joints]            pedestrian skeletons from 3D keypoints
+    world/ego/skeletons/K                   pedestrian K's 3D keypoints (the annotation context at
+                                            world/ego draws the COCO bones between them)
     world/ego/points/NAME                   point clouds the stages left in ``Frame.files`` (PLY)
     world/ego/traffic_lights[/lamp]         housings coloured by state with labels, the lit lamp
     world/ego/signs                         sign plates with their value
@@ -59,13 +60,13 @@ from twin import palette
 from twin.errors import InputError
 from twin.io import temp_beside
 from twin.units import DEFAULT_UNITS, check_units, to_units
-from twin.vocab import WARNING_EVENTS
+from twin.vocab import COCO_KEYPOINTS, COCO_SKELETON, WARNING_EVENTS
 
-from .run_folder import (FOLLOW_EYE, LABEL_LIFT, MESH_FOR_SIGN, MeshLibrary, Odometry, RunFolder, bind_address,
-                         check_port, ego_lane_surface, fixture_placement, lamp_cubes, lamp_size, lane_strips,
-                         light_label, mat_to_quat_xyzw, mesh_for, object_label, object_placement, object_size,
-                         port_open, posed, read_image, road_surface, server_port, sign_label, skeleton_segments,
-                         url_host, velocity_arrow, yaw_quat_xyzw)
+from .run_folder import (FOLLOW_EYE, KEYPOINT_ID, LABEL_LIFT, MESH_FOR_SIGN, SKELETON_SCORE, MeshLibrary, Odometry,
+                         RunFolder, bind_address, check_port, ego_lane_surface, fixture_placement, lamp_cubes,
+                         lamp_size, lane_strips, light_label, mat_to_quat_xyzw, mesh_for, object_label,
+                         object_placement, object_size, port_open, posed, read_image, road_surface, server_port,
+                         sign_label, url_host, velocity_arrow, yaw_quat_xyzw)
 
 APP_ID = "twin"
 EGO_MESH_OFFSET = (-0.9, 0.0, 0.0)  # the ego car's centre behind the camera, m
@@ -138,7 +139,7 @@ def blueprint(debug_names: list[str] = (), *, play_state: str | None = None, pan
                                contents=["+ /world/**", "- /world/ego/camera/image/objects",
                                          "- /world/ego/camera/image/traffic_lights",
                                          "- /world/ego/camera/image/signs",
-                                         "- /world/ego/camera/image/skeletons"])
+                                         "- /world/ego/camera/image/skeletons/**"])
     camera = rrb.Spatial2DView(name="camera", origin="world/ego/camera/image",
                                contents=["$origin/**", "/world/ego/lanes", "/world/ego/objects/**",
                                          "/world/ego/traffic_lights", "/world/ego/signs"])
@@ -226,6 +227,11 @@ class RecordingWriter:
         rr = self.rr
         self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         self.rec.log("world/ego", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        # a pedestrian's joints are keypoints of the class "person": Rerun draws the bones
+        self.rec.log("world/ego", rr.AnnotationContext([rr.ClassDescription(
+            info=rr.AnnotationInfo(id=0, label="person", color=palette.SKELETON),
+            keypoint_annotations=[rr.AnnotationInfo(id=i, label=n) for i, n in enumerate(COCO_KEYPOINTS)],
+            keypoint_connections=list(COCO_SKELETON))]), static=True)
         if self.run.timing_note:  # beside the events, for the whole recording
             self.rec.log("events/timing", rr.TextLog(self.run.timing_note, level="WARN"), static=True)
         ego = self.meshes.get("car")
@@ -366,7 +372,7 @@ class RecordingWriter:
             by_cls[o.cls].append(o)
         lamps, lamp_cols, lamp_half, lamp_rot = [], [], [], []
         arrow_o, arrow_v = [], []
-        bones, joints, bones2d = [], [], []
+        posed_people = []
         box2d, box2d_cols, box2d_labels = [], [], []
         for cls, objs in sorted(by_cls.items()):
             base = f"world/ego/objects/{cls}"
@@ -410,9 +416,7 @@ class RecordingWriter:
                     box2d_cols.append(color)
                     box2d_labels.append(label)
                 if o.keypoints:
-                    bones.extend(skeleton_segments(o.keypoints, "xyz"))
-                    joints.extend(k.xyz for k in o.keypoints if k.xyz is not None and k.score >= 0.3)
-                    bones2d.extend(skeleton_segments(o.keypoints, "uv"))
+                    posed_people.append(o)
         if arrow_o:
             self._row("world/ego/velocity", "Arrows3D", style={"colors": [palette.VELOCITY], "radii": [0.07]},
                       origins=np.array(arrow_o, f32), vectors=np.array(arrow_v, f32))
@@ -426,14 +430,16 @@ class RecordingWriter:
             self._row("world/ego/camera/image/objects", "Boxes2D", style={"radii": [1.5], "show_labels": False},
                       half_sizes=b[:, 2:] / 2, centers=b[:, :2] + b[:, 2:] / 2,
                       colors=np.array(box2d_cols, np.uint8), labels=box2d_labels)
-        if bones:
-            self._row("world/ego/skeletons", "LineStrips3D", style={"colors": [palette.SKELETON], "radii": [0.03]},
-                      strips=list(np.array(bones, f32)))
-            self._row("world/ego/skeletons/joints", "Points3D", style={"colors": [palette.SKELETON], "radii": [0.05]},
-                      positions=np.array(joints, f32))
-        if bones2d:
-            self._row("world/ego/camera/image/skeletons", "LineStrips2D",
-                      style={"colors": [palette.SKELETON], "radii": [1.5]}, strips=list(np.array(bones2d, f32)))
+        for k, o in enumerate(posed_people):  # one entity a person: keypoints connect within an entity
+            for entity, kind, space, radius in ((f"world/ego/skeletons/{k}", "Points3D", "xyz", 0.05),
+                                                (f"world/ego/camera/image/skeletons/{k}", "Points2D", "uv", 2.5)):
+                sure = [p for p in o.keypoints if getattr(p, space) is not None and p.score >= SKELETON_SCORE
+                        and p.name in KEYPOINT_ID]
+                if sure:
+                    self._row(entity, kind, style={"radii": [radius], "show_labels": False},
+                              positions=np.array([getattr(p, space) for p in sure], f32),
+                              keypoint_ids=np.array([KEYPOINT_ID[p.name] for p in sure], np.uint16),
+                              class_ids=np.zeros(len(sure), np.uint16))
 
     def _boxes2d(self, entity: str, items, color_of, label_of) -> None:
         boxed = [it for it in items if it.box is not None]

@@ -972,9 +972,10 @@ def ego_lane_surface(lanes: list[Lane], z: float = 0.01,
 
 # pedestrians ---------------------------------------------------------------------------
 KEYPOINT_ID = {n: i for i, n in enumerate(COCO_KEYPOINTS)}
+SKELETON_SCORE = 0.3  # keypoints scored lower are not drawn
 
 
-def skeleton_segments(keypoints: list[Keypoint], space: str = "xyz", min_score: float = 0.3) -> np.ndarray:
+def skeleton_segments(keypoints: list[Keypoint], space: str = "xyz", min_score: float = SKELETON_SCORE) -> np.ndarray:
     """Bones of a COCO skeleton as ``(N, 2, D)`` segments between confident keypoints
     (D = 3 for ``xyz``, 2 for ``uv``)."""
     pos = {}
