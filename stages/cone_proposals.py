@@ -24,8 +24,9 @@ paint every cone shares (:func:`find_cones`):
 5. **place** (with a camera): its bottom edge on the ground plane gives its range, at which
    its height must be a cone's (0.25-1.2 m).
 
-Orange paint on people (high-visibility vests) is not a cone: the caller drops proposals
-inside person boxes. Convention: boxes ``x1, y1, x2, y2`` px of the image given.
+Orange paint on a found object (a worker's high-visibility vest, a vehicle's amber lamp) is
+not a cone: the detect stage drops proposals half inside any detected or carried box.
+Convention: boxes ``x1, y1, x2, y2`` px of the image given.
 """
 
 from __future__ import annotations
