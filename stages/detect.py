@@ -45,6 +45,11 @@ class DetectConfig(StageConfig):
     union_height: float = option(1.25, 0)  # ... and vehicle boxes this much taller than a better one they hold (0: keep)
     confirm_people: bool = True  # nanodet: a second network (CenterNet) re-checks unsure people (confirm_unsure)
     confirm_below: float = option(0.6, 0, 1)  # ... those scored under this
+    # a person box whose MoveNet keypoints score under this on average holds no body (a
+    # barrier, a face behind a window): dropped (0 = no check); boxes under pose_min_px are
+    # too small to tell
+    pose_check: float = option(0.15, 0, 1)
+    pose_min_px: float = option(30.0, 1)
     confirm_vehicles_below: float = option(0.6, 0, 1)  # nanodet: ... and vehicles scored under this (0: none)
     confirm_vehicles_max: int = option(4, 0)  # ... at most this many a frame, the least sure first (each ~40 ms)
     recheck: int = option(5, 1)  # video: a box the second network refused stays refused this many frames while it lasts
@@ -213,6 +218,26 @@ def confirm_unsure(det: Objects, image: np.ndarray, second, below: float = 0.6, 
     return det[np.array([i not in drop for i in range(len(det))], bool)]
 
 
+def confirm_poses(det: Objects, image: np.ndarray, poses, min_score: float, min_px: float,
+                  known: np.ndarray | None = None) -> Objects:
+    """Without the people whose body the pose network does not find: the mean score of the
+    17 keypoints ``poses(image, boxes)`` gives each person box at least ``min_px`` tall is
+    under ``min_score``. ``known`` (``(N,)`` bool) ones, continuing a person kept in the last
+    frame, stay unchecked.
+
+    On the KITTI object frames the detected people that match a labelled pedestrian scored
+    0.19-0.52, while five of the fifteen false ones (a barrier, a face behind a van's window,
+    ...) scored 0.05-0.17; synthetic walkers score 0.43-0.65."""
+    h = det.xyxy[:, 3] - det.xyxy[:, 1]
+    check = np.flatnonzero((det.cls == "person") & (h >= min_px) & (True if known is None else ~known))
+    if not len(check):
+        return det
+    scores = poses(image, det.xyxy[check])[:, :, 2].mean(axis=1)
+    keep = np.ones(len(det), bool)
+    keep[check[scores < min_score]] = False
+    return det if keep.all() else det[keep]
+
+
 def to_scene(det: Objects, width: int, height: int, margin: float = 2.0) -> dict:
     """Scene fragment of detections: the rows of ``objects`` (boxes touching the image
     border are ``truncated``; ``carried`` from the field of that name, where set) and
@@ -327,6 +352,7 @@ class Detect(Stage):
         self._files = None
         self._net = None
         self._second = None
+        self._pose_net = None
         self._memory: dict | None = None  # the last frame's road objects (stages.box_carry.carry)
         if c.backend == "files":
             if not c.boxes:
@@ -359,6 +385,17 @@ class Detect(Stage):
             except (FileNotFoundError, ValueError) as e:
                 raise InputError(str(e)) from None
         return self._net
+
+    def _poses(self, image: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+        """MoveNet's keypoints ``(N, 17, 3)`` of the people in ``boxes`` (loaded on first use)."""
+        if self._pose_net is None:
+            from .detectors.movenet import MoveNet
+
+            try:
+                self._pose_net = MoveNet()
+            except (FileNotFoundError, ValueError) as e:
+                raise InputError(str(e)) from None
+        return self._pose_net.poses(image, boxes)
 
     def _second_opinion(self, crops: list[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray, list[str]]]:
         """CenterNet's detections in each crop (loaded on first use; four crops a run),
@@ -442,6 +479,8 @@ class Detect(Stage):
                 det = confirm_unsure(det, image, self._second_opinion, c.confirm_vehicles_below,
                                      max_checks=c.confirm_vehicles_max, family=VEHICLES, known=continues(det, memory),
                                      refused=refused_of(det))
+            if c.pose_check > 0:
+                det = confirm_poses(det, image, self._poses, c.pose_check, c.pose_min_px, known=continues(det, memory))
             kept = set(det.key.tolist())
             out = [i for i, k in enumerate(before.key.tolist()) if k not in kept]
             refused = {"xyxy": before.xyxy[out].round(2).tolist(), "cls": [before.cls[i] for i in out],

@@ -305,3 +305,21 @@ def test_centernet_reads_four_crops_in_one_mosaic_as_it_reads_each():
             found += 1
     assert found >= 2  # the crops hold cars
     assert len(net.detect_many(crops[:1])) == 1
+
+
+def test_people_without_a_body_are_dropped_by_their_pose():
+    from twin.objects import Objects
+    from twin.stages.detect import confirm_poses
+
+    det = Objects.create(np.array([[0, 0, 20, 60], [30, 0, 50, 60], [60, 0, 70, 20], [80, 0, 120, 40.0]]),
+                         [0.9, 0.5, 0.5, 0.7], ["person", "person", "person", "car"])
+    calls = []
+
+    def poses(image, boxes):  # the first person has a body, the second none; the small one goes unchecked
+        calls.append(len(boxes))
+        return np.stack([np.full((17, 3), 0.4), np.full((17, 3), 0.05)])[:len(boxes)]
+
+    out = confirm_poses(det, np.zeros((60, 120, 3), np.uint8), poses, 0.15, 30)
+    assert out.cls.tolist() == ["person", "person", "car"] and out.xyxy[1, 0] == 60 and calls == [2]
+    known = np.array([False, True, False, False])
+    assert len(confirm_poses(det, np.zeros((60, 120, 3), np.uint8), poses, 0.15, 30, known=known)) == 4
