@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import json
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -223,7 +223,7 @@ def confirm_poses(det: Objects, image: np.ndarray, poses, min_score: float, min_
     """Without the people whose body the pose network does not find: the mean score of the
     17 keypoints ``poses(image, boxes)`` gives each person box at least ``min_px`` tall is
     under ``min_score``. ``known`` (``(N,)`` bool) ones, continuing a person kept in the last
-    frame, stay unchecked.
+    frame, stay unchecked. The checked rows keep their keypoints in the field ``pose``.
 
     On the KITTI object frames the detected people that match a labelled pedestrian scored
     0.19-0.52, while five of the fifteen false ones (a barrier, a face behind a van's window,
@@ -232,9 +232,13 @@ def confirm_poses(det: Objects, image: np.ndarray, poses, min_score: float, min_
     check = np.flatnonzero((det.cls == "person") & (h >= min_px) & (True if known is None else ~known))
     if not len(check):
         return det
-    scores = poses(image, det.xyxy[check])[:, :, 2].mean(axis=1)
+    kps = poses(image, det.xyxy[check])
+    looked = [None] * len(det)  # the keypoints go along as the field "pose" (the pose stage reuses them)
+    for i, kp in zip(check, kps):
+        looked[i] = kp
+    det = replace(det, fields=det.fields | {"pose": looked})
     keep = np.ones(len(det), bool)
-    keep[check[scores < min_score]] = False
+    keep[check[kps[:, :, 2].mean(axis=1) < min_score]] = False
     return det if keep.all() else det[keep]
 
 
@@ -342,7 +346,7 @@ class Detect(Stage):
     name = "detect"
     Config = DetectConfig
     provides = ("objects", "objects.cls", "objects.score", "objects.box", "objects.truncated", "objects.carried",
-                "traffic_lights", "traffic_lights.score", "traffic_lights.box", "coco_signs")
+                "traffic_lights", "traffic_lights.score", "traffic_lights.box", "coco_signs", "person_poses")
     needs_previous = True  # carried boxes are tracked from the previous image
     stateful = True  # ... from the boxes of the previous frame
 
@@ -518,6 +522,8 @@ class Detect(Stage):
             det = with_cones(det, ctx.frame.image, ctx.calib.camera, c.cone_min_height,
                              (ctx.prefetched or {}).get("cones"))
         scene = to_scene(det, k.width, k.height)
+        rows = [p for p, cls in zip(det.column("pose"), det.cls) if cls not in ("traffic_light", "stop_sign")]
+        ctx.provide("person_poses", {key: p for key, p in enumerate(rows) if p is not None})  # keys as to_scene's
         stops = det[det.cls == "stop_sign"]
         ctx.provide("coco_signs", stops)
         if ctx.frame.load_image is not None:

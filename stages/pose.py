@@ -23,14 +23,14 @@ from twin.palette import SKELETON, to_bgr
 from twin.stage import Context, Stage, StageConfig, option
 from twin.vocab import COCO_KEYPOINTS, COCO_SKELETON
 
-from .detectors.movenet import MoveNet
+from .detectors.movenet import PAD, MoveNet
 
 
 @dataclass
 class PoseConfig(StageConfig):
     min_height: float = option(48.0, 1)  # px: smaller people get no pose (too few pixels a limb)
     max_people: int = option(6, 0)  # a frame: the tallest boxes first (each costs a network run)
-    pad: float = option(1.25, 1, 3)  # crop side over the box's longer side
+    pad: float = option(PAD, 1, 3)  # crop side over the box's longer side
     min_score: float = option(0.1, 0, 1)  # keypoints the network scores lower are left out
     # a keypoint this share of the box's size outside it is a neighbour's joint (people who
     # overlap share a crop, and MoveNet follows the clearer limb): its score becomes 0
@@ -54,10 +54,19 @@ def lift_keypoints(camera: Camera, uv: np.ndarray, centre: np.ndarray) -> np.nda
     return camera.t + rays * s[:, None]
 
 
-def pose_people(net: MoveNet, image: np.ndarray, boxes: np.ndarray, c: PoseConfig) -> np.ndarray:
+def pose_people(net, image: np.ndarray, boxes: np.ndarray, c: PoseConfig, known: list | None = None) -> np.ndarray:
     """``(N, 17, 3)`` keypoints (u, v px, score) of the people in ``boxes`` ``(N, 4)``, those
-    outside their own box (by ``c.margin`` of its size) scored 0."""
-    kps = net.poses(image, boxes, c.pad)
+    outside their own box (by ``c.margin`` of its size) scored 0. ``known``: per box, its
+    keypoints where the network already ran on it with the same crop (else None)."""
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
+    known = known if known is not None and c.pad == PAD else [None] * len(boxes)
+    todo = [i for i, k in enumerate(known) if k is None]
+    kps = np.zeros((len(boxes), 17, 3))
+    if todo:
+        kps[todo] = net.poses(image, boxes[todo], c.pad)
+    for i, k in enumerate(known):
+        if k is not None:
+            kps[i] = k
     b = np.asarray(boxes, np.float64).reshape(-1, 1, 4)
     m = c.margin * np.maximum(b[..., 2] - b[..., 0], b[..., 3] - b[..., 1])
     inside = ((kps[..., 0] >= b[..., 0] - m) & (kps[..., 0] <= b[..., 2] + m)
@@ -85,7 +94,8 @@ class Pose(Stage):
     name = "pose"
     Config = PoseConfig
     consumes = ("objects.box", "objects.cls")
-    uses = ("objects.center", "ground")  # ground: the measured road plane the centres stand on
+    # ground: the measured road plane the centres stand on; person_poses: keypoints detect made
+    uses = ("objects.center", "ground", "person_poses")
     provides = ("objects.keypoints",)
 
     def __init__(self, config: PoseConfig | None = None) -> None:
@@ -94,9 +104,13 @@ class Pose(Stage):
 
     @property
     def net(self) -> MoveNet:
-        if self._net is None:  # opened on first use: a run with no people loads no model
+        if self._net is None:  # opened on first use: a run with no people to pose loads no model
             self._net = MoveNet(threads=self.config.threads)
         return self._net
+
+    def poses(self, image: np.ndarray, boxes: np.ndarray, pad: float) -> np.ndarray:
+        """The network's keypoints of ``boxes`` (:meth:`MoveNet.poses`), opening it if need be."""
+        return self.net.poses(image, boxes, pad)
 
     def chosen(self, ctx: Context):
         """The frame's people this stage poses: tall enough, the tallest ``max_people``."""
@@ -112,7 +126,8 @@ class Pose(Stage):
         people = self.chosen(ctx)
         if not len(people):
             return {}
-        kps = pose_people(self.net, ctx.frame.image, people.xyxy, c)
+        made = ctx.product("person_poses") or {}
+        kps = pose_people(self, ctx.frame.image, people.xyxy, c, [made.get(int(k)) for k in people.key])
         ground = ctx.product("ground")
         cam = ground.camera if ground is not None else ctx.calib.camera
         centres = people.column("center")

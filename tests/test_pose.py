@@ -175,3 +175,19 @@ def test_eval_pose_on_a_synthetic_sequence_in_2d_and_3d():
     assert m["xyz_err_rel_median"] < 0.06 and m["ankle_z_err_median"] < 0.15  # the feet on the road
     res = subprocess.run([sys.executable, "-m", "twin", "eval", "pose"], capture_output=True, text=True, timeout=60)
     assert res.returncode != 0 and "--synth-seed" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_the_stage_reuses_the_keypoints_the_detect_stage_made():
+    img = np.full((120, 160, 3), 90, np.uint8)
+    cam = Camera.mounted(Intrinsics(100, 100, 80, 60, 160, 120), 1.5)
+    frame = FrameInput(0, 0.0, Calibration(cam), load_image=lambda: img)
+    person = {"key": 0, "cls": "person", "score": 0.9, "box": {"x1": 60, "y1": 10, "x2": 100, "y2": 110},
+              "center": [8.0, 0.0, 0.9]}
+    made = np.column_stack((np.linspace(62, 98, 17), np.linspace(12, 108, 17), np.full(17, 0.8)))
+    stage = Pose()
+    out = stage.process(Context(frame, None, {"objects": [person]}, {"person_poses": {0: made}}))
+    kps = out["objects"][0]["keypoints"]
+    assert stage._net is None  # no second run of the network
+    assert [k["uv"] for k in kps] == [[round(u, 1), round(v, 1)] for u, v in made[:, :2].tolist()]
+    assert stage.process(Context(frame, None, {"objects": [person]}, {"person_poses": {}}))["objects"][0]["keypoints"] \
+        is not None and stage._net is not None  # none made: the stage runs it

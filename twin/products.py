@@ -29,6 +29,9 @@ PRODUCTS: dict[str, str] = {
               "to it, camera height), smoothed over time; lifting, lanes and motion use it (stage ego)",
     "coco_signs": "twin.objects.Objects: the detector's COCO stop-sign boxes and scores, which the signs stage "
                   "classifies beside its own proposals (stage detect)",
+    "person_poses": "dict[int, numpy.ndarray]: MoveNet's keypoints (17, 3: u, v px, score; crop pad "
+                    "stages.detectors.movenet.PAD) of the person boxes the detect stage looked at for a body, by "
+                    "object key, so the pose stage need not run the network on them again (stage detect)",
     "shape_yaw": "dict[int, float]: heading (rad, ego frame) of vehicles from the rectangle fitted to their "
                  "stereo points seen from above, by object key (stage stereo)",
 }

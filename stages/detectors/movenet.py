@@ -19,6 +19,7 @@ import numpy as np
 from .nanodet import open_checked
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "assets" / "models" / "movenet-lightning.onnx"
+PAD = 1.25  # crop side over the box's longer side
 
 
 def square_crops(boxes: np.ndarray, pad: float) -> np.ndarray:
@@ -39,7 +40,7 @@ class MoveNet:
         self.input_name: str = inp.name
         self.size: int = int(inp.shape[1])
 
-    def poses(self, image_bgr: np.ndarray, boxes: np.ndarray, pad: float = 1.25) -> np.ndarray:
+    def poses(self, image_bgr: np.ndarray, boxes: np.ndarray, pad: float = PAD) -> np.ndarray:
         """``(N, 17, 3)`` keypoints (u, v px, score) of the person in each of ``boxes``
         ``(N, 4)`` of one ``HxWx3`` BGR image."""
         if image_bgr.ndim != 3 or image_bgr.shape[2] != 3:
