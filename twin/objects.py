@@ -49,6 +49,21 @@ def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return inter / np.maximum(box_area(a)[:, None] + box_area(b)[None, :] - inter, 1e-9)
 
 
+def greedy_pairs(iou: np.ndarray, min_iou: float) -> list[tuple[int, int]]:
+    """One-to-one pairs ``(i, j)`` of the rows and columns of a pairwise IoU matrix
+    ``(N, M)``, best overlap first, each at least ``min_iou`` (the evaluations' matching of
+    found boxes to labelled ones)."""
+    iou = np.asarray(iou, np.float64)
+    used_i, used_j, out = set(), set(), []
+    for i, j in zip(*np.unravel_index(np.argsort(-iou, axis=None, kind="stable"), iou.shape)):
+        if iou[i, j] < min_iou:
+            break
+        if i not in used_i and j not in used_j:
+            used_i.add(i), used_j.add(j)
+            out.append((int(i), int(j)))
+    return out
+
+
 def box_containment(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Pairwise share ``(N, M)`` of each ``a`` box's area lying inside each ``b`` box."""
     a = np.asarray(a, np.float64).reshape(-1, 4)

@@ -41,7 +41,7 @@ import cv2
 import numpy as np
 
 from twin.errors import InputError
-from twin.objects import box_iou
+from twin.objects import box_iou, greedy_pairs
 from twin.vocab import COCO_KEYPOINTS
 
 HELP = "pedestrian keypoints on COCO-style keypoint JSON (pck_0_5, COCO keypoint AP), labelled or detected boxes"
@@ -106,12 +106,8 @@ def to_coco(doc: dict, names: list[str]) -> dict:
 def match_people(gt_xyxy: np.ndarray, det_xyxy: np.ndarray, min_iou: float = 0.5) -> np.ndarray:
     """For each labelled person, the index of its detected box (greedy by IoU, one each), -1 for none."""
     out = np.full(len(gt_xyxy), -1)
-    if not len(gt_xyxy) or not len(det_xyxy):
-        return out
-    iou = box_iou(gt_xyxy, det_xyxy)
-    for g, d in sorted(np.argwhere(iou >= min_iou).tolist(), key=lambda gd: -iou[gd[0], gd[1]]):
-        if out[g] < 0 and d not in out:
-            out[g] = d
+    for g, d in greedy_pairs(box_iou(gt_xyxy, det_xyxy), min_iou):
+        out[g] = d
     return out
 
 
@@ -181,18 +177,22 @@ def run_synthetic(args: argparse.Namespace) -> dict:
             diag = float(np.hypot(g["box"]["x2"] - g["box"]["x1"], g["box"]["y2"] - g["box"]["y1"]))
             rng = float(np.hypot(*g["center"][:2]))
             people += 1
+            truth, pred = np.zeros((17, 3)), np.full((17, 2), np.inf)  # what the stage leaves out is missed
             for k in g["keypoints"]:
-                total += 1
+                i = COCO_KEYPOINTS.index(k["name"])
+                truth[i] = [*k["uv"], 1.0]
                 p = kp.get(k["name"])
                 if p is None:
                     continue
-                hits += int(np.hypot(p["uv"][0] - k["uv"][0], p["uv"][1] - k["uv"][1]) <= 0.1 * diag)
+                pred[i] = p["uv"]
                 if p.get("xyz") is not None and k.get("xyz") is not None:
                     e = float(np.linalg.norm(np.subtract(p["xyz"], k["xyz"])))
                     err.append(e)
                     rel.append(e / rng)
                     if k["name"] in ("left_ankle", "right_ankle"):
                         ankle.append(abs(p["xyz"][2] - k["xyz"][2]))
+            n, h = pck_hits(pred, truth, diag)
+            total, hits = total + n, hits + h
     med = lambda v: round(float(np.median(v)), 4) if v else None  # noqa: E731
     return {"data": "synthetic", "seed": args.synth_seed, "frames": len(frames), "boxes": args.boxes,
             "min_height": args.min_height, "people": people, "keypoints": total,

@@ -31,7 +31,7 @@ import cv2
 import numpy as np
 
 from twin.errors import InputError
-from twin.objects import box_iou
+from twin.objects import box_iou, greedy_pairs
 
 HELP = ("traffic cones: recall, precision and range on the nuScenes mono3d layout or a synthetic sequence "
         "(--synth-seed); false cones on KITTI object")
@@ -130,19 +130,8 @@ def match_cones(boxes: np.ndarray, truth: np.ndarray, counted: np.ndarray, iou_m
     """Pairs ``(found, truth)`` of cone boxes by IoU (greedy, best first) with the truth
     cones that count (``counted``), and the number of false cones: those matching no truth
     cone at all (one matching an uncounted cone is neither)."""
-    iou = box_iou(boxes, truth)
-    pairs, taken, false = [], set(), 0
-    best = iou.max(axis=1) if len(truth) else np.zeros(len(boxes))
-    for d in np.argsort(-best, kind="stable"):
-        order = np.argsort(-iou[d], kind="stable") if len(truth) else []
-        g = next((int(g) for g in order if iou[d, g] >= iou_min and g not in taken), -1)
-        if g < 0:
-            false += 1
-        else:
-            taken.add(g)
-            if counted[g]:
-                pairs.append((int(d), g))
-    return pairs, false
+    matched = greedy_pairs(box_iou(boxes, truth), iou_min)
+    return [(d, g) for d, g in matched if counted[g]], len(boxes) - len(matched)
 
 
 def run_synthetic(args: argparse.Namespace, detect) -> dict:

@@ -78,18 +78,11 @@ def read_gtsdb(path: Path) -> dict[str, list[tuple[np.ndarray, int]]]:
 
 def match(boxes: np.ndarray, labels: list[tuple[np.ndarray, int]], iou_min: float) -> dict:
     """Greedy one-to-one matching of a frame's signs to its labels by IoU (best first)."""
-    from twin.objects import box_iou
+    from twin.objects import box_iou, greedy_pairs
 
-    gt = np.array([b for b, _ in labels]).reshape(-1, 4)
-    iou = box_iou(boxes, gt) if len(boxes) and len(gt) else np.zeros((len(boxes), len(gt)))
-    pairs = sorted(((iou[i, j], i, j) for i in range(len(boxes)) for j in range(len(gt)) if iou[i, j] >= iou_min),
-                   reverse=True)
-    used_d, used_g, out = set(), set(), []
-    for _, i, j in pairs:
-        if i not in used_d and j not in used_g:
-            used_d.add(i), used_g.add(j)
-            out.append((i, j))
-    return {"pairs": out, "unmatched": [i for i in range(len(boxes)) if i not in used_d]}
+    out = greedy_pairs(box_iou(boxes, np.array([b for b, _ in labels]).reshape(-1, 4)), iou_min)
+    found = {i for i, _ in out}
+    return {"pairs": out, "unmatched": [i for i in range(len(boxes)) if i not in found]}
 
 
 def nominal_calibration(images: Path, out: Path) -> Path:
