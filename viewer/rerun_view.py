@@ -62,11 +62,11 @@ from twin.io import temp_beside
 from twin.units import DEFAULT_UNITS, check_units, to_units
 from twin.vocab import COCO_KEYPOINTS, COCO_SKELETON, WARNING_EVENTS
 
-from .run_folder import (FOLLOW_EYE, KEYPOINT_ID, LABEL_LIFT, MESH_FOR_SIGN, SKELETON_SCORE, MeshLibrary, Odometry,
-                         RunFolder, bind_address, check_port, ego_lane_surface, fixture_placement, lamp_cubes,
-                         lamp_size, lane_strips, light_label, mat_to_quat_xyzw, mesh_for, object_label,
-                         object_placement, object_size, port_open, posed, read_image, road_surface, server_port,
-                         sign_label, url_host, velocity_arrow, yaw_quat_xyzw)
+from .run_folder import (FOLLOW_EYE, LABEL_LIFT, MESH_FOR_SIGN, MeshLibrary, Odometry, RunFolder, bind_address,
+                         check_port, confident_keypoints, ego_lane_surface, fixture_placement, lamp_cubes, lamp_size,
+                         lane_strips, light_label, mat_to_quat_xyzw, mesh_for, object_label, object_placement,
+                         object_size, port_open, posed, read_image, road_surface, server_port, sign_label, url_host,
+                         velocity_arrow, yaw_quat_xyzw)
 
 APP_ID = "twin"
 EGO_MESH_OFFSET = (-0.9, 0.0, 0.0)  # the ego car's centre behind the camera, m
@@ -433,13 +433,11 @@ class RecordingWriter:
         for k, o in enumerate(posed_people):  # one entity a person: keypoints connect within an entity
             for entity, kind, space, radius in ((f"world/ego/skeletons/{k}", "Points3D", "xyz", 0.05),
                                                 (f"world/ego/camera/image/skeletons/{k}", "Points2D", "uv", 2.5)):
-                sure = [p for p in o.keypoints if getattr(p, space) is not None and p.score >= SKELETON_SCORE
-                        and p.name in KEYPOINT_ID]
+                sure = confident_keypoints(o.keypoints, space)
                 if sure:
                     self._row(entity, kind, style={"radii": [radius], "show_labels": False},
-                              positions=np.array([getattr(p, space) for p in sure], f32),
-                              keypoint_ids=np.array([KEYPOINT_ID[p.name] for p in sure], np.uint16),
-                              class_ids=np.zeros(len(sure), np.uint16))
+                              positions=np.array(list(sure.values()), f32),
+                              keypoint_ids=np.array(list(sure), np.uint16), class_ids=np.zeros(len(sure), np.uint16))
 
     def _boxes2d(self, entity: str, items, color_of, label_of) -> None:
         boxed = [it for it in items if it.box is not None]

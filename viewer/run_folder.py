@@ -975,14 +975,21 @@ KEYPOINT_ID = {n: i for i, n in enumerate(COCO_KEYPOINTS)}
 SKELETON_SCORE = 0.3  # keypoints scored lower are not drawn
 
 
-def skeleton_segments(keypoints: list[Keypoint], space: str = "xyz", min_score: float = SKELETON_SCORE) -> np.ndarray:
-    """Bones of a COCO skeleton as ``(N, 2, D)`` segments between confident keypoints
-    (D = 3 for ``xyz``, 2 for ``uv``)."""
+def confident_keypoints(keypoints: list[Keypoint], space: str = "xyz",
+                        min_score: float = SKELETON_SCORE) -> dict[int, list[float]]:
+    """COCO index -> position (``xyz`` or ``uv``) of the keypoints sure enough to draw."""
     pos = {}
     for k in keypoints:
         val = k.xyz if space == "xyz" else k.uv
         if val is not None and k.score >= min_score and k.name in KEYPOINT_ID:
             pos[KEYPOINT_ID[k.name]] = val
+    return pos
+
+
+def skeleton_segments(keypoints: list[Keypoint], space: str = "xyz", min_score: float = SKELETON_SCORE) -> np.ndarray:
+    """Bones of a COCO skeleton as ``(N, 2, D)`` segments between confident keypoints
+    (D = 3 for ``xyz``, 2 for ``uv``)."""
+    pos = confident_keypoints(keypoints, space, min_score)
     segs = [(pos[a], pos[b]) for a, b in COCO_SKELETON if a in pos and b in pos]
     d = 3 if space == "xyz" else 2
     return np.asarray(segs, dtype=np.float64).reshape(-1, 2, d)
