@@ -25,6 +25,7 @@ from twin.vocab import COCO_TO_TWIN, PART_PRONE, ROAD_CLASSES, VEHICLES
 
 from .box_carry import carry, continues, follow
 from .cone_proposals import find_cones
+from .detectors import opened
 from .draw import draw_boxes
 
 
@@ -375,19 +376,16 @@ class Detect(Stage):
         """The ONNX model, loaded on first use (replayed boxes need none)."""
         if self._net is None:
             c = self.config
-            try:
-                if c.backend == "nanodet":
-                    from .detectors.nanodet import DEFAULT_MODEL, NanoDet
+            if c.backend == "nanodet":
+                from .detectors.nanodet import DEFAULT_MODEL, NanoDet
 
-                    self._net = NanoDet(c.model or DEFAULT_MODEL, tile_overlap=c.tile_overlap,
-                                        tile_aspect=c.tile_aspect, full_frame=c.full_frame)
-                else:
-                    from .detectors.yolo import YoloOnnx
+                self._net = opened(lambda: NanoDet(c.model or DEFAULT_MODEL, tile_overlap=c.tile_overlap,
+                                                   tile_aspect=c.tile_aspect, full_frame=c.full_frame))
+            else:
+                from .detectors.yolo import YoloOnnx
 
-                    names = [n.strip() for n in c.names.split(",")] if c.names else None
-                    self._net = YoloOnnx(c.model, names)
-            except (FileNotFoundError, ValueError) as e:
-                raise InputError(str(e)) from None
+                names = [n.strip() for n in c.names.split(",")] if c.names else None
+                self._net = opened(lambda: YoloOnnx(c.model, names))
         return self._net
 
     def _poses(self, image: np.ndarray, boxes: np.ndarray) -> np.ndarray:
@@ -395,10 +393,7 @@ class Detect(Stage):
         if self._pose_net is None:
             from .detectors.movenet import MoveNet
 
-            try:
-                self._pose_net = MoveNet()
-            except (FileNotFoundError, ValueError) as e:
-                raise InputError(str(e)) from None
+            self._pose_net = opened(MoveNet)
         return self._pose_net.poses(image, boxes)
 
     def _second_opinion(self, crops: list[np.ndarray]) -> list[tuple[np.ndarray, np.ndarray, list[str]]]:
@@ -407,10 +402,7 @@ class Detect(Stage):
         if self._second is None:
             from .detectors.centernet import CenterNet
 
-            try:
-                self._second = CenterNet()
-            except (FileNotFoundError, ValueError) as e:
-                raise InputError(str(e)) from None
+            self._second = opened(CenterNet)
         names = self._second.class_names
         return [(boxes, scores, [COCO_TO_TWIN.get(names[i], "other") for i in ids.tolist()])
                 for boxes, scores, ids in self._second.detect_many(crops)]

@@ -23,6 +23,7 @@ from twin.palette import SKELETON, to_bgr
 from twin.stage import Context, Stage, StageConfig, option
 from twin.vocab import COCO_KEYPOINTS, COCO_SKELETON
 
+from .detectors import opened
 from .detectors.movenet import PAD, MoveNet
 
 
@@ -105,7 +106,7 @@ class Pose(Stage):
     @property
     def net(self) -> MoveNet:
         if self._net is None:  # opened on first use: a run with no people to pose loads no model
-            self._net = MoveNet(threads=self.config.threads)
+            self._net = opened(lambda: MoveNet(threads=self.config.threads))
         return self._net
 
     def poses(self, image: np.ndarray, boxes: np.ndarray, pad: float) -> np.ndarray:
