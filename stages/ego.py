@@ -66,6 +66,10 @@ class EgoConfig(StageConfig):
     still: float = option(0.05, 0)  # m between frames: below it the road's tilt is not measured
     plane_travel: float = option(0.5, 0)  # m between frames: a shorter drive does not measure the road's tilt
     ground_smoothing: float = option(0.2, gt=0, hi=1)  # weight of a frame's road normal in the smoothed one
+    # rad: a frame's measured road tilt is trusted no more than the calibrated plane until
+    # the frames after it agree with it (the spread of KITTI object labels' road pitch
+    # about the calibrated plane is 0.015 rad: the body's pitch and the slope ahead)
+    tilt_sigma: float = option(0.015, gt=0)
     accel: float = option(6.0, gt=0)  # m/s²: how fast the speed may change (filter; hard braking is 8)
     yaw_accel: float = option(0.3, gt=0)  # rad/s²: how fast the yaw rate may change (filter)
     max_sigma: float = option(1.0, gt=0)  # m/s: a speed less certain than this is not written ...
@@ -224,6 +228,22 @@ def road_mask(camera: Camera, far: float = 30.0, half_width: float = 4.0, margin
     road &= vv.ravel() > camera.horizon_v() + margin * k.height
     small = road.reshape(uu.shape).astype(np.uint8) * 255
     return cv2.resize(small, (k.width, k.height), interpolation=cv2.INTER_NEAREST)
+
+
+def tilt_of(camera: Camera, normal: np.ndarray) -> float:
+    """Pitch (rad) of ``camera`` mounted on the road plane of camera-frame ``normal``."""
+    return GroundPlane.from_normal(camera, normal, "mono").camera.pitch
+
+
+def smoothed_tilt_variance(frame_var: float, plane_var: float, step: float, w: float) -> tuple[float, float]:
+    """The variances (rad²) of one frame's measured road pitch and of the smoothed plane's
+    after a frame that measured it ``step`` away from the smoothed plane, which takes it in
+    with weight ``w``. The steps' mean square (weight ``w``) is a frame's error (the
+    measurement's noise and the road's own change from frame to frame); the smoothed plane's
+    is propagated through the smoothing, ``(1 − w)²·P + w²·q`` (``w / (2 − w)·q`` once
+    settled)."""
+    q = (1 - w) * frame_var + w * step**2
+    return q, (1 - w) ** 2 * plane_var + w**2 * q
 
 
 def plane_homography(K: np.ndarray, motion: EgoMotion, normal: np.ndarray, height: float) -> np.ndarray:
@@ -495,7 +515,8 @@ class Ego(Stage):
         self.load_state(None)
 
     def state_dict(self) -> dict:
-        return {"filter": self.filter, "prior": self.prior, "normal": self.normal, "normal_at": self.normal_at}
+        return {"filter": self.filter, "prior": self.prior, "normal": self.normal, "normal_at": self.normal_at,
+                "tilt": self.tilt}
 
     def load_state(self, state: dict | None) -> None:
         state = state or {}
@@ -503,6 +524,8 @@ class Ego(Stage):
         self.prior: np.ndarray | None = state.get("prior")  # last road homography
         self.normal: np.ndarray | None = state.get("normal")  # smoothed road normal, camera frame
         self.normal_at: int | None = state.get("normal_at")  # the frame that last measured it
+        # variances (rad²) of a frame's measured road pitch and of the smoothed plane's
+        self.tilt: tuple[float, float] = tuple(state.get("tilt", (0.0, 0.0)))
 
     def _road_masks(self, camera: Camera, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The road region and, for the previous frame, where it may have come from (3x as
@@ -606,7 +629,12 @@ class Ego(Stage):
         self.prior = rm.H
         if rm.normal is not None and np.linalg.norm(rm.motion.t) >= c.plane_travel:
             w = c.ground_smoothing
-            n = rm.normal if self.normal is None else (1 - w) * self.normal + w * rm.normal
+            if self.normal is None:
+                n, self.tilt = rm.normal, (c.tilt_sigma**2, c.tilt_sigma**2)
+            else:
+                n = (1 - w) * self.normal + w * rm.normal
+                step = tilt_of(cam, rm.normal) - tilt_of(cam, self.normal)
+                self.tilt = smoothed_tilt_variance(*self.tilt, step, w)
             self.normal, self.normal_at = n / np.linalg.norm(n), f.index
         speed, yaw_rate = camera_to_ego(cam, rm.motion, dt)
         samples = np.array([camera_to_ego(cam, m, dt) for m in rm.samples]).reshape(-1, 2)
@@ -628,7 +656,10 @@ class Ego(Stage):
         got = self.measure(ctx, dt)
         out: dict = {}
         if self.normal is not None:
-            plane = GroundPlane.from_normal(f.calib.camera, self.normal, "mono", updated=self.normal_at == f.index)
+            if self.normal_at != f.index:  # carried: the road may have tilted since, as much as it does a frame
+                self.tilt = (self.tilt[0], min(self.tilt[1] + self.tilt[0], c.tilt_sigma**2))
+            plane = GroundPlane.from_normal(f.calib.camera, self.normal, "mono", updated=self.normal_at == f.index,
+                                            pitch_sigma=math.sqrt(self.tilt[1]))
             ctx.provide("ground", plane)
             out["ground"] = plane.as_scene()
         if got is None:

@@ -16,7 +16,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from twin.lifting import height_sigmas, lift_ground, lift_mounted, size_priors
+from twin.lifting import height_sigmas, lift_ground, lift_mounted, plane_pitch_sigma, size_priors
 from twin.objects import rows
 from twin.stage import Context, Stage, StageConfig, option
 from twin.vocab import MOUNTING, VEHICLES, sign_height
@@ -70,8 +70,10 @@ class Lift(Stage):
         cam = ground.camera if ground is not None else ctx.calib.camera
         objs = ctx.objects
         objs = objs[objs.has("box")]
+        pitch_sigma = plane_pitch_sigma(ground.pitch_sigma if ground is not None else None, c.pitch_sigma,
+                                        c.pitch_spread)
         res = lift_ground(cam, objs.xyxy, size_priors(objs.cls), objs.flag("truncated"), c.horizon_margin,
-                          c.refine_size, c.pitch_sigma, height_sigmas(objs.cls),
+                          c.refine_size, pitch_sigma, height_sigmas(objs.cls),
                           on_road=np.isin(objs.cls, list(VEHICLES)) if c.frame_pitch and ctx.frame.still else None,
                           pitch_spread=c.pitch_spread)
         centre, size = [_vec(x) for x in res["center"]], [_vec(x) for x in res["size"]]

@@ -103,6 +103,21 @@ def test_ground_plane_from_a_normal_is_the_camera_mounted_on_it():
     assert plane.as_scene() == {"pitch": 0.035, "roll": -0.012, "height": 1.6, "source": "mono"}
 
 
+def test_the_smoothed_plane_is_as_sure_of_its_tilt_as_the_frames_agree():
+    """The smoothed road plane starts as unsure as the calibrated one; frames whose tilt
+    agrees to 1 mrad bring it to about ``sqrt(w / (2 - w))`` mrad; a frame far off raises
+    it again."""
+    from twin.stages.ego import smoothed_tilt_variance
+
+    w, tilt = 0.2, (0.015**2, 0.015**2)
+    for step in np.random.default_rng(0).choice([-1e-3, 1e-3], 60):
+        tilt = smoothed_tilt_variance(*tilt, step, w)
+    assert np.sqrt(tilt[0]) == pytest.approx(1e-3, rel=0.05)
+    assert np.sqrt(tilt[1]) == pytest.approx(1e-3 * np.sqrt(w / (2 - w)), rel=0.1)
+    jolted = smoothed_tilt_variance(*tilt, 0.02, w)
+    assert jolted[0] > 50 * tilt[0] and jolted[1] > 2 * tilt[1]
+
+
 def test_ego_stage_never_reads_a_still_car_as_reversing():
     """Standing still, the road does not move: the stage writes 0 m/s, never a negative
     speed from noise, with its uncertainty."""

@@ -119,6 +119,36 @@ def test_the_lift_stage_puts_objects_on_the_measured_road_plane():
     assert on_plane < 0.3 and calibrated_only > 3 * on_plane
 
 
+def test_a_surely_measured_plane_outweighs_the_height_prior():
+    """A person 7 % shorter than the prior, 30 m ahead, is lifted about 7 % too far on the
+    calibrated plane (15 mrad: the height prior wins); on a plane measured to 0.5 mrad
+    the bottom edge (its error now the road's 5 mrad scatter under objects) weighs as
+    much as the prior, and the error halves."""
+    from twin.calib import Calibration
+    from twin.lifting import plane_pitch_sigma
+    from twin.products import GroundPlane
+    from twin.stage import Context, FrameInput
+    from twin.stages.ego import road_down
+    from twin.stages.lift import Lift
+
+    assert plane_pitch_sigma(None, 0.015, 0.005) == 0.015
+    assert plane_pitch_sigma(0.0005, 0.015, 0.005) == pytest.approx(np.hypot(0.0005, 0.005))
+    assert plane_pitch_sigma(0.05, 0.015, 0.005) == 0.015  # never less sure than the calibration
+    cam = Camera.mounted(K, 1.65)
+    size = np.array(SIZE_PRIORS["person"]) * [1, 1, 0.93]
+    box = box_of(cam, (30.0, 1.0), size)
+    objects = [{"box": dict(zip(("x1", "y1", "x2", "y2"), map(float, box))), "cls": "person", "score": 0.9}]
+    frame = FrameInput(0, 0.0, Calibration(cam))
+
+    def error(sigma):
+        plane = GroundPlane.from_normal(cam, road_down(cam), "mono", pitch_sigma=sigma)
+        out = Lift().process(Context(frame, None, {"objects": [dict(o) for o in objects]}, {"ground": plane}))
+        return out["objects"][0]["center"][0] / 30.0 - 1
+
+    sure, unsure = error(0.0005), error(None)
+    assert unsure > 0.05 and 0 < sure < 0.6 * unsure
+
+
 def test_vehicles_share_the_road_pitch_of_the_frame():
     """The road tilts 1 deg against the calibration: alone, a car's bottom edge puts it
     too near; three other cars whose heights disagree with their bottom edges by the same

@@ -15,6 +15,8 @@ Convention: ego frame (x forward, y left, z up, m); camera frame OpenCV; ``size`
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .geometry import Camera
@@ -71,6 +73,15 @@ def occluded_bottom(boxes: np.ndarray, margin: float = 2.0) -> np.ndarray:
              (b[None, :, 1] <= v[:, None]) & (v[:, None] <= b[None, :, 3]) & (b[None, :, 3] > v[:, None] + margin)
     np.fill_diagonal(inside, False)
     return inside.any(axis=1)
+
+
+def plane_pitch_sigma(measured: float | None, calibrated: float, spread: float) -> float:
+    """The error (rad) of the road's pitch under an object: the calibrated plane's
+    ``calibrated`` (the body's pitch and the slope ahead), or on a plane measured this
+    drive with an error ``measured``, that and ``spread``, the road's own scatter from
+    the ground under one object to the next (KITTI object labels: 0.005 rad about the
+    mean of the frame's others, 0.015 about the calibrated plane)."""
+    return calibrated if measured is None else min(math.hypot(measured, spread), calibrated)
 
 
 def ground_depth(camera: Camera, uv: np.ndarray, pitch: np.ndarray) -> np.ndarray:

@@ -26,7 +26,8 @@ PRODUCTS: dict[str, str] = {
               "face and its error, m), ground_depth, ground_sigma (the same from the bottom edge on the road "
               "alone, NaN where there is none) (stage lift)",
     "ground": "twin.products.GroundPlane: the road plane under the ego this frame (pitch, roll of the camera "
-              "to it, camera height), smoothed over time; lifting, lanes and motion use it (stage ego)",
+              "to it, camera height, the error of the pitch), smoothed over time; lifting, lanes and motion use "
+              "it (stage ego)",
     "coco_signs": "twin.objects.Objects: the detector's COCO stop-sign boxes and scores, which the signs stage "
                   "classifies beside its own proposals (stage detect)",
     "person_poses": "dict[int, numpy.ndarray]: MoveNet's keypoints (17, 3: u, v px, score; crop pad "
@@ -66,15 +67,18 @@ class GroundPlane:
     frame's z axis the plane's up); in the scene, its ``pitch`` and ``roll`` (rad, as
     :func:`twin.geometry.mounting_rotation`) and ``height`` of the optical centre above the road, m;
     ``source`` says what measured it ("mono": the road's homography between frames,
-    whose scale is the calibrated height; "stereo")."""
+    whose scale is the calibrated height; "stereo"); ``pitch_sigma`` the error of its
+    pitch (rad), by which lifting weighs a bottom edge's range."""
 
     camera: Camera
     source: str
     updated: bool = True  # measured on this frame (else carried from an earlier one)
+    pitch_sigma: float | None = None  # rad: the error of its tilt (None: not known)
 
     @classmethod
     def from_normal(cls, calibrated: Camera, normal: np.ndarray, source: str,
-                    height: float | None = None, updated: bool = True) -> "GroundPlane":
+                    height: float | None = None, updated: bool = True,
+                    pitch_sigma: float | None = None) -> "GroundPlane":
         """The plane of unit ``normal`` (camera frame, pointing down to the road) at
         ``height`` (default the calibrated one) below the camera: the calibrated ego frame
         turned by the least rotation that makes its z axis the plane's up."""
@@ -90,9 +94,12 @@ class GroundPlane:
             Q = np.eye(3) + s * Kx + (1 - c) * Kx @ Kx  # Rodrigues: turns up onto z
         t = calibrated.t.copy()
         t[2] = calibrated.height if height is None else height
-        return cls(Camera(calibrated.intrinsics, transform(Q @ calibrated.R, t)), source, updated)
+        return cls(Camera(calibrated.intrinsics, transform(Q @ calibrated.R, t)), source, updated, pitch_sigma)
 
     def as_scene(self) -> dict:
         cam = self.camera
-        return {"pitch": round(cam.pitch, 5), "roll": round(cam.roll, 5), "height": round(cam.height, 4),
-                "source": self.source}
+        out = {"pitch": round(cam.pitch, 5), "roll": round(cam.roll, 5), "height": round(cam.height, 4),
+               "source": self.source}
+        if self.pitch_sigma is not None:
+            out["pitch_sigma"] = round(self.pitch_sigma, 6)
+        return out

@@ -17,7 +17,7 @@ from typing import Annotated, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
-SCHEMA_VERSION = "1.4"
+SCHEMA_VERSION = "1.5"
 SCHEMA_FILE = Path(__file__).with_name("scene.schema.json")
 
 Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
@@ -83,6 +83,7 @@ class GroundInfo(Model):
     roll: float = Field(description="turn about the forward axis, rad")
     height: float = Field(gt=0, description="optical centre above the road, m")
     source: Literal["mono", "stereo", "calibration"] = Field(description="what measured it")
+    pitch_sigma: float | None = Field(None, ge=0, description="error (1 sigma) of the pitch, rad (schema 1.5)")
 
 
 class Box2D(Model):
