@@ -14,7 +14,14 @@
   texture for corners (smooth asphalt a few metres a frame), **direct road alignment**
   (:mod:`twin.stages.road_align`) takes over: the rotation from an essential matrix on the
   whole static scene, the distance searched from standstill to ``max_speed`` by
-  correlating the road's pixels. A Kalman filter smooths both and coasts through misses.
+  correlating the road's pixels. Where the road's two halves disagree (one holds only a
+  solid line, a dash matches a gap), the whole road's most prominent peaks are kept as
+  candidates, and the filter weighs them against the drive so far (probabilistic data
+  association): one that fits is taken, none that fits changes nothing.
+
+A Kalman filter of speed and acceleration (and of the yaw rate) smooths the readings and
+coasts through misses along the acceleration it measured; a road homography's reading
+counts as no surer than the scatter of the last readings about a smooth drive shows.
 
 The camera motion becomes the ego's: ``speed`` is the signed distance travelled per
 second (forward positive), ``yaw_rate`` the turn about ego z per second (left positive).
@@ -42,7 +49,7 @@ from twin.stage import Context, FrameInput, Stage, StageConfig, option
 from twin.flowfield import EgoMotion, grey, sample_flow, tracked_both_ways
 from twin.products import GroundPlane
 
-from .road_align import RoadView, road_distance
+from .road_align import COARSE, RoadView, road_distance
 
 LK_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
 ROAD_LK_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 10, 0.03)  # pre-warped: small residual motion
@@ -70,7 +77,11 @@ class EgoConfig(StageConfig):
     # the frames after it agree with it (the spread of KITTI object labels' road pitch
     # about the calibrated plane is 0.015 rad: the body's pitch and the slope ahead)
     tilt_sigma: float = option(0.015, gt=0)
-    accel: float = option(6.0, gt=0)  # m/s²: how fast the speed may change (filter; hard braking is 8)
+    # the speed filter's drive (KITTI tracking's GPS/IMU, 14 urban drives at 10 Hz: the
+    # acceleration's rms is 0.68 m/s², its 99th percentile 2.0; its half-second mean
+    # changes by 0.47 m/s² rms over a second, 1.6 at the 99th percentile)
+    accel: float = option(2.0, gt=0)  # m/s²: 1-sigma of the acceleration where the filter starts
+    jerk: float = option(1.0, gt=0)  # m/s³ per √s: how fast the acceleration changes
     yaw_accel: float = option(0.3, gt=0)  # rad/s²: how fast the yaw rate may change (filter)
     max_sigma: float = option(1.0, gt=0)  # m/s: a speed less certain than this is not written ...
     lost_sigma: float = option(4.0, gt=0)  # m/s: ... and one less certain than this is forgotten (the next starts afresh)
@@ -80,6 +91,11 @@ class EgoConfig(StageConfig):
     direct_score: float = option(0.2, -1, 1)  # the least correlation of a direct alignment ...
     direct_contrast: float = option(0.0, 0, 2)  # ... and its least prominence over the search curve
     max_speed: float = option(45.0, gt=0)  # m/s: the fastest drive direct alignment searches
+    # where the road's halves disagree, the whole road's peaks are candidates for the drive,
+    # weighed against the filter's prediction: this is the chance that the true drive is
+    # among them (Tesla drive, frames 20-130: in about 6 of 10 such frames one of the 3 is
+    # within 1 m/s of the speed that the frames around them read)
+    direct_detect: float = option(0.6, 0, 1)
 
 
 @dataclass
@@ -89,6 +105,8 @@ class EgoEstimate:
     motion: EgoMotion  # camera motion between the frames
     inliers: int
     source: str
+    # an ambiguous reading: candidate speeds (m/s) and their weights (sum 1); ``speed`` is the likeliest
+    candidates: tuple[tuple[float, float], ...] = ()
 
 
 def camera_to_ego(camera: Camera, motion: EgoMotion, dt: float) -> tuple[float, float]:
@@ -244,6 +262,21 @@ def smoothed_tilt_variance(frame_var: float, plane_var: float, step: float, w: f
     settled)."""
     q = (1 - w) * frame_var + w * step**2
     return q, (1 - w) ** 2 * plane_var + w**2 * q
+
+
+def reading_scatter(readings: list[tuple[int, float]], least: int = 3) -> float:
+    """The noise (1-sigma, m/s) of a run of speed readings ``(frame, speed)`` by their own
+    scatter: a smooth drive's speed barely bends over three frames, so the second
+    difference of three readings in consecutive frames is their noise, ``√6`` times over
+    (the median's, for a reading whose road was mostly a car); 0 with fewer than
+    ``least`` such triples. It is what the road homography's own spread misses: a coarse
+    frame rate, a compressed video (Tesla drive, 5 fps: readings scatter 0.5-1 m/s where
+    they claim 0.15)."""
+    d = [b - 2 * m + a for (i, a), (j, m), (k, b) in zip(readings, readings[1:], readings[2:])
+         if j == i + 1 and k == j + 1]
+    if len(d) < least:
+        return 0.0
+    return 1.4826 * float(np.median(np.abs(d))) / math.sqrt(6.0)
 
 
 def plane_homography(K: np.ndarray, motion: EgoMotion, normal: np.ndarray, height: float) -> np.ndarray:
@@ -466,32 +499,94 @@ def road_motion(prev: np.ndarray, cur: np.ndarray, camera: Camera, mask: np.ndar
 
 @dataclass
 class SpeedFilter:
-    """A constant-velocity Kalman filter of the ego's speed and yaw rate (independent,
-    each a random walk driven by ``accel`` m/s² and ``yaw_accel`` rad/s²): smooth values
-    and their 1-sigma from noisy per-frame measurements, with a gate that refuses a
-    measurement far outside what the filter expects (a frame whose road was mostly a car)."""
+    """A Kalman filter of the ego's speed with its acceleration (constant acceleration
+    driven by white jerk of ``jerk`` m/s³ per √s) and of its yaw rate (a random walk
+    driven by ``yaw_accel`` rad/s²), the two independent: smooth values and their 1-sigma
+    from noisy per-frame readings, with a gate that refuses a reading far outside what the
+    filter expects (a frame whose road was mostly a car). Through frames without a
+    reading the speed goes on changing as it did (a car pulling away from the lights goes
+    on pulling away), less and less sure; a braking car comes to rest, it does not back up.
 
-    x: np.ndarray  # (speed m/s, yaw rate rad/s)
-    var: np.ndarray  # their variances
-    refused: int = 0  # measurements refused in a row
+    ``x`` (speed m/s, yaw rate rad/s) and ``var`` their variances; ``s`` (speed,
+    acceleration m/s²) with its covariance ``P`` is the speed's whole state, started with
+    no acceleration, give or take ``accel0``."""
 
-    def predict(self, dt: float, accel: float, yaw_accel: float) -> None:
-        self.var = self.var + np.array([accel, yaw_accel]) ** 2 * dt * dt
+    s: np.ndarray  # (speed m/s, acceleration m/s²)
+    P: np.ndarray  # (2, 2)
+    yaw: float  # rad/s
+    yaw_var: float
+    accel0: float  # m/s²: 1-sigma of the acceleration where the filter (re)starts
+    refused: int = 0  # readings refused in a row
+
+    @classmethod
+    def start(cls, z: np.ndarray, var: np.ndarray, accel0: float) -> "SpeedFilter":
+        """A filter at reading ``z`` (speed, yaw rate) of variances ``var``."""
+        return cls(np.array([float(z[0]), 0.0]), np.diag([float(var[0]), accel0**2]), float(z[1]), float(var[1]),
+                   accel0)
+
+    @property
+    def x(self) -> np.ndarray:
+        return np.array([self.s[0], self.yaw])
+
+    @property
+    def var(self) -> np.ndarray:
+        return np.array([self.P[0, 0], self.yaw_var])
+
+    def predict(self, dt: float, jerk: float, yaw_accel: float) -> None:
+        F = np.array([[1.0, dt], [0.0, 1.0]])
+        moving = self.s[0] >= 0
+        self.s = F @ self.s
+        self.P = F @ self.P @ F.T + jerk**2 * np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]])
+        if moving and self.s[0] < 0:
+            self.s = np.zeros(2)  # braked to a halt
+        self.yaw_var += (yaw_accel * dt) ** 2
+
+    def _speed_update(self, z: float, r: float) -> tuple[np.ndarray, np.ndarray]:
+        gain = self.P[:, 0] / (self.P[0, 0] + r)
+        return self.s + gain * (z - self.s[0]), self.P - np.outer(gain, self.P[0])
+
+    def _yaw_update(self, z: float, r: float) -> None:
+        g = self.yaw_var / (self.yaw_var + r)
+        self.yaw, self.yaw_var = self.yaw + g * (z - self.yaw), (1 - g) * self.yaw_var
 
     def update(self, z: np.ndarray, var: np.ndarray, gate: float = 4.0, reset_after: int = 3) -> bool:
-        """Fuse a measurement; refused (``False``) when it lies ``gate`` sigmas away, unless
+        """Fuse a reading; refused (``False``) when it lies ``gate`` sigmas away, unless
         ``reset_after`` were refused in a row (then the filter restarts from it)."""
         if np.any((z - self.x) ** 2 > gate * gate * (self.var + var)):
             self.refused += 1
             if self.refused < reset_after:
                 return False
-            self.x, self.var = z.copy(), var.copy()
+            restarted = SpeedFilter.start(z, var, self.accel0)
+            self.s, self.P, self.yaw, self.yaw_var = restarted.s, restarted.P, restarted.yaw, restarted.yaw_var
         else:
-            gain = self.var / (self.var + var)
-            self.x = self.x + gain * (z - self.x)
-            self.var = (1 - gain) * self.var
+            self.s, self.P = self._speed_update(float(z[0]), float(var[0]))
+            self._yaw_update(float(z[1]), float(var[1]))
         self.refused = 0
         return True
+
+    def associate(self, candidates: tuple[tuple[float, float], ...], speed_var: float, yaw_rate: float,
+                  yaw_var: float, p_detect: float, max_speed: float, gate: float = 4.0) -> None:
+        """Fuse a reading that offers several speeds, of which at most one is the drive
+        (probabilistic data association): ``candidates`` ``(speed, weight)``, the weights
+        summing to 1, each with variance ``speed_var``; with probability ``p_detect`` one of
+        them is right, the others lie anywhere in ``[0, max_speed]``. The state becomes
+        the mixture of "none is right" (the prediction) and each candidate's update, weighed
+        by how well it fits the prediction, collapsed to its mean and covariance, so that a
+        reading none of whose candidates fits leaves the prediction as it was. The yaw rate
+        (from the static scene's rotation, not the road) is updated as usual, within the
+        gate."""
+        if (yaw_rate - self.yaw) ** 2 <= gate * gate * (self.yaw_var + yaw_var):
+            self._yaw_update(yaw_rate, yaw_var)
+        S = self.P[0, 0] + speed_var
+        z = np.array([c[0] for c in candidates], np.float64)
+        w = np.array([c[1] for c in candidates], np.float64)
+        fit = w * np.exp(-0.5 * (z - self.s[0]) ** 2 / S) / math.sqrt(2 * math.pi * S)
+        beta = np.concatenate(([1 - p_detect], p_detect * fit * max_speed))  # against clutter's 1 / max_speed
+        beta /= beta.sum()
+        states = [(self.s, self.P)] + [self._speed_update(float(zk), speed_var) for zk in z]
+        mean = sum(b * st for b, (st, _) in zip(beta, states))
+        self.s = mean
+        self.P = sum(b * (P + np.outer(st - mean, st - mean)) for b, (st, P) in zip(beta, states))
 
 
 class Ego(Stage):
@@ -516,7 +611,7 @@ class Ego(Stage):
 
     def state_dict(self) -> dict:
         return {"filter": self.filter, "prior": self.prior, "normal": self.normal, "normal_at": self.normal_at,
-                "tilt": self.tilt}
+                "tilt": self.tilt, "readings": self.readings}
 
     def load_state(self, state: dict | None) -> None:
         state = state or {}
@@ -526,6 +621,7 @@ class Ego(Stage):
         self.normal_at: int | None = state.get("normal_at")  # the frame that last measured it
         # variances (rad²) of a frame's measured road pitch and of the smoothed plane's
         self.tilt: tuple[float, float] = tuple(state.get("tilt", (0.0, 0.0)))
+        self.readings: list[tuple[int, float]] = list(state.get("readings", []))  # the last road homographies' speeds
 
     def _road_masks(self, camera: Camera, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The road region and, for the previous frame, where it may have come from (3x as
@@ -569,7 +665,16 @@ class Ego(Stage):
         if al is None or al.at_edge or al.score < c.direct_score or al.contrast <= c.direct_contrast:
             return None
         if al.sigma / dt > c.lost_sigma:
-            return None  # the road's halves disagree: it gave no single answer
+            # the road's halves disagree: no single answer, but the whole road's peaks
+            # are candidates for the filter to weigh against the drive so far
+            if not al.candidates:
+                return None
+            self.prior = None  # no homography to start the next frame's road features from
+            total = sum(p for _, p in al.candidates)
+            cands = tuple((d / dt, p / total) for d, p in al.candidates)
+            var = np.array([max(COARSE / dt, 0.15) ** 2, 0.01 ** 2])  # a candidate is placed on the coarse pass
+            return EgoEstimate(cands[0][0], yaw_rate, EgoMotion(R, move(al.candidates[0][0])), inliers, "mono",
+                               cands), var
         motion = EgoMotion(R, move(al.distance))
         self.prior = plane_homography(camera.intrinsics.K, motion, normal, camera.height)
         var = np.array([max(al.sigma / dt, 0.15) ** 2, 0.01 ** 2])  # yaw: essential-matrix rotation noise (KITTI)
@@ -617,7 +722,8 @@ class Ego(Stage):
         priors = [] if self.prior is None else [self.prior]
         if self.filter is not None:  # the drive as the filter expects it, on the road as last measured
             down = road_down(cam) if self.normal is None else self.normal
-            motion = EgoMotion.from_ego(cam, dt, float(self.filter.x[0]), float(self.filter.x[1]))
+            speed = float(self.filter.s[0] + self.filter.s[1] * dt / 2)  # the mean over the frame pair
+            motion = EgoMotion.from_ego(cam, dt, speed, float(self.filter.x[1]))
             priors.append(plane_homography(cam.intrinsics.K, motion, down, cam.height))
         gp, gc = grey(p.image), grey(f.image)
         rm = None
@@ -640,7 +746,8 @@ class Ego(Stage):
         samples = np.array([camera_to_ego(cam, m, dt) for m in rm.samples]).reshape(-1, 2)
         # half-sample spread / √2 is the full sample's; floors for the model's own error
         spread = samples.std(axis=0) / math.sqrt(2) if len(samples) >= 3 else np.array([1.0, 0.05])
-        var = np.maximum(spread, [0.15, 0.003]) ** 2
+        self.readings = [r for r in self.readings if r[0] >= f.index - 8] + [(f.index, speed)]
+        var = np.maximum(spread, [max(0.15, reading_scatter(self.readings)), 0.003]) ** 2
         return EgoEstimate(speed, yaw_rate, rm.motion, rm.inliers, "mono"), var
 
     def process(self, ctx: Context) -> dict:
@@ -650,7 +757,7 @@ class Ego(Stage):
             return {}
         f, p = ctx.frame, ctx.previous
         if p is None or f.load_image is None or p.load_image is None or not f.timestamp - p.timestamp > 0:
-            self.filter, self.prior = None, None  # a new start: nothing carries over
+            self.filter, self.prior, self.readings = None, None, []  # a new start: nothing carries over
             return {}
         dt = f.timestamp - p.timestamp
         got = self.measure(ctx, dt)
@@ -662,18 +769,26 @@ class Ego(Stage):
                                             pitch_sigma=math.sqrt(self.tilt[1]))
             ctx.provide("ground", plane)
             out["ground"] = plane.as_scene()
+        if got is not None and got[0].candidates and self.filter is None:
+            got = None  # an ambiguous reading cannot start the filter
         if got is None:
             if self.filter is None:
                 return out
-            self.filter.predict(dt, c.accel, c.yaw_accel)
+            self.filter.predict(dt, c.jerk, c.yaw_accel)
             source = self.method(f)
+        elif got[0].candidates:
+            est, var = got
+            self.filter.predict(dt, c.jerk, c.yaw_accel)
+            self.filter.associate(est.candidates, float(var[0]), est.yaw_rate, float(var[1]), c.direct_detect,
+                                  c.max_speed)
+            source = est.source
         else:
             est, var = got
             z = np.array([est.speed, est.yaw_rate])
             if self.filter is None or est.source == "stereo":  # stereo is metric per frame: smoothing only lags
-                self.filter = SpeedFilter(z, var)
+                self.filter = SpeedFilter.start(z, var, c.accel)
             else:
-                self.filter.predict(dt, c.accel, c.yaw_accel)
+                self.filter.predict(dt, c.jerk, c.yaw_accel)
                 self.filter.update(z, var)
             source = est.source
         if self.filter.var[0] > c.max_sigma ** 2:

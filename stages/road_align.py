@@ -74,6 +74,9 @@ class RoadView:
         return small.astype(np.float32)
 
 
+COARSE = 0.1  # m: the step of the search's first, whole-range pass
+
+
 def highpass(img: np.ndarray, sigma: float = 2.0) -> np.ndarray:
     """The image less its blur: texture and edges, without lighting, vignetting or shading."""
     return img - cv2.GaussianBlur(img, (0, 0), sigma)
@@ -81,7 +84,8 @@ def highpass(img: np.ndarray, sigma: float = 2.0) -> np.ndarray:
 
 def road_distance(prev: np.ndarray, cur: np.ndarray, view: RoadView, keep: np.ndarray, R: np.ndarray,
                   move: Callable[[float], np.ndarray], normal: np.ndarray, height: float, lo: float, hi: float,
-                  coarse: float = 0.1, fine: float = 0.02, baseline: float = 1.0) -> "Alignment | None":
+                  coarse: float = COARSE, fine: float = 0.02, baseline: float = 1.0,
+                  candidates: int = 3) -> "Alignment | None":
     """The distance driven between two frames by direct road alignment (see module).
 
     ``prev``/``cur``: :meth:`RoadView.undistort` images; ``keep`` (bool, the view's shape):
@@ -89,7 +93,9 @@ def road_distance(prev: np.ndarray, cur: np.ndarray, view: RoadView, keep: np.nd
     frames; ``move(d)`` the camera translation ``t`` for a drive of ``d`` m; ``normal``
     the road's unit normal in the camera frame (down) and ``height`` the camera's above it.
     ``d`` is searched in ``[lo, hi]`` m, on a ``coarse`` grid, then a ``fine`` one around
-    the best. Returns ``None`` when the road has fewer than 500 pixels to compare."""
+    the best; the whole road's ``candidates`` most prominent peaks are kept as well, for a
+    road whose halves disagree. Returns ``None`` when the road has fewer than 500 pixels
+    to compare."""
     v0, v1 = view.rows
     hc = highpass(cur)[v0:v1]
     hp = highpass(prev)
@@ -158,7 +164,17 @@ def road_distance(prev: np.ndarray, cur: np.ndarray, view: RoadView, keep: np.nd
               for j in (1, 2)]
     spread = abs(halves[0] - halves[1]) / 2 if min(first[:, 1].max(), first[:, 2].max()) > -1 else hi - lo
     at_edge = k == 0 and lo > 0 or k == len(grid) - 1
-    return Alignment(d, max(spread, fine), float(second[:, 0].max()), float(prominence[k, 0]), at_edge)
+    return Alignment(d, max(spread, fine), float(second[:, 0].max()), float(prominence[k, 0]), at_edge,
+                     _candidates(grid, first[:, 0], prominence[:, 0], candidates))
+
+
+def _candidates(grid: np.ndarray, curve: np.ndarray, prominence: np.ndarray, k: int) -> tuple:
+    """The ``k`` most prominent local peaks of a search curve as ``(distance m,
+    prominence)``, each placed by the parabola through it and its neighbours."""
+    inner = np.arange(1, len(grid) - 1)
+    at = inner[(curve[inner] >= curve[inner - 1]) & (curve[inner] > curve[inner + 1]) & (prominence[inner] > 0)]
+    at = at[np.argsort(-prominence[at], kind="stable")][:k]
+    return tuple((_peak(grid[i - 1:i + 2], curve[i - 1:i + 2]), float(prominence[i])) for i in at)
 
 
 def _peak(xs: np.ndarray, ys: np.ndarray) -> float:
@@ -178,10 +194,12 @@ class Alignment:
     """A direct road alignment: ``distance`` driven (m), its uncertainty ``sigma`` (m, half
     the left and right halves' disagreement), the best ``score`` (NCC), its ``contrast``
     (prominence over the search curve's running median: a flat curve says nothing) and
-    whether the best lay at the search's far end (``at_edge``: the drive may be longer)."""
+    whether the best lay at the search's far end (``at_edge``: the drive may be longer);
+    ``candidates``: the whole road's most prominent peaks, ``(distance m, prominence)``."""
 
     distance: float
     sigma: float
     score: float
     contrast: float
     at_edge: bool
+    candidates: tuple = ()

@@ -81,17 +81,57 @@ def test_batched_dlt_homographies():
 
 
 def test_speed_filter_smooths_refuses_an_outlier_and_restarts_after_several():
-    f = SpeedFilter(np.array([10.0, 0.0]), np.array([0.04, 1e-5]))
+    f = SpeedFilter.start(np.array([10.0, 0.0]), np.array([0.04, 1e-5]), 2.0)
     for z in (10.2, 9.8, 10.1):
-        f.predict(0.1, 3.0, 0.3)
+        f.predict(0.1, 1.0, 0.3)
         assert f.update(np.array([z, 0.0]), np.array([0.04, 1e-5]))
     assert f.x[0] == pytest.approx(10.0, abs=0.2) and f.var[0] < 0.04
-    f.predict(0.1, 3.0, 0.3)
+    f.predict(0.1, 1.0, 0.3)
     assert not f.update(np.array([25.0, 0.0]), np.array([0.04, 1e-5]))  # a frame whose road was a car
     for _ in range(2):
-        f.predict(0.1, 3.0, 0.3)
+        f.predict(0.1, 1.0, 0.3)
         f.update(np.array([25.0, 0.0]), np.array([0.04, 1e-5]))
     assert f.x[0] == pytest.approx(25.0)  # three in a row: the drive did change
+
+
+def test_speed_filter_keeps_a_car_pulling_away_pulling_away():
+    """Readings of a car pulling away at 2 m/s², then a second without any: the filter
+    goes on along the acceleration it measured (a constant-velocity filter would hold the
+    last speed, 2 m/s behind by then), less sure; a braking car comes to rest, never
+    backs up."""
+    f = SpeedFilter.start(np.array([5.0, 0.0]), np.array([0.04, 1e-5]), 2.0)
+    for k in range(1, 21):
+        f.predict(0.1, 1.0, 0.3)
+        assert f.update(np.array([5.0 + 0.2 * k, 0.0]), np.array([0.04, 1e-5]))
+    assert f.s[1] == pytest.approx(2.0, abs=0.3)
+    sure = f.var[0]
+    for _ in range(10):
+        f.predict(0.1, 1.0, 0.3)
+    assert f.x[0] == pytest.approx(11.0, abs=0.4) and f.var[0] > sure
+    braking = SpeedFilter(np.array([0.5, -3.0]), np.diag([0.01, 0.1]), 0.0, 1e-5, 2.0)
+    braking.predict(0.5, 1.0, 0.3)
+    assert braking.x[0] == 0.0 and braking.s[1] == 0.0
+
+
+def test_an_ambiguous_reading_counts_only_where_it_fits_the_drive():
+    """Of a reading's candidate speeds, the one near the prediction pulls the filter to
+    it and makes it surer; candidates that fit nowhere leave the prediction as it was."""
+    f = SpeedFilter.start(np.array([25.0, 0.0]), np.array([1.0, 1e-4]), 2.0)
+    f.associate(((8.0, 0.5), (25.8, 0.3), (40.0, 0.2)), 0.25, 0.0, 1e-4, 0.6, 45.0)
+    assert f.x[0] == pytest.approx(25.6, abs=0.15) and f.var[0] < 0.5
+    g = SpeedFilter.start(np.array([25.0, 0.0]), np.array([1.0, 1e-4]), 2.0)
+    g.associate(((8.0, 0.6), (40.0, 0.4)), 0.25, 0.0, 1e-4, 0.6, 45.0)
+    assert g.x[0] == pytest.approx(25.0, abs=1e-3) and g.var[0] == pytest.approx(1.0, rel=1e-3)
+
+
+def test_readings_scatter_is_their_noise_about_a_smooth_drive():
+    from twin.stages.ego import reading_scatter
+
+    rng = np.random.default_rng(1)
+    speeds = 10 + 0.3 * np.arange(200) + rng.normal(0, 0.5, 200)  # accelerating, noise 0.5 m/s
+    assert reading_scatter(list(enumerate(speeds))) == pytest.approx(0.5, rel=0.15)
+    assert reading_scatter([(0, 10.0), (1, 11.0), (2, 10.0), (3, 11.0)]) == 0.0  # too few triples
+    assert reading_scatter([(0, 10.0), (2, 14.0), (4, 10.0), (6, 14.0), (8, 10.0)]) == 0.0  # not consecutive
 
 
 def test_ground_plane_from_a_normal_is_the_camera_mounted_on_it():

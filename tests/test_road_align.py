@@ -65,6 +65,8 @@ def test_road_distance_finds_the_drive(camera: Camera, drive: float) -> None:
     assert al is not None and not al.at_edge
     assert al.distance == pytest.approx(drive, abs=0.03)
     assert al.score > 0.5 and al.sigma < 0.05
+    assert al.candidates[0][0] == pytest.approx(drive, abs=0.05)  # the whole road's most prominent peak
+    assert all(p > 0 for _, p in al.candidates) and len(al.candidates) <= 3
 
 
 def test_what_moves_with_the_camera_does_not_pull_to_standstill(camera: Camera) -> None:
