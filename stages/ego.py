@@ -93,9 +93,9 @@ class EgoConfig(StageConfig):
     max_speed: float = option(45.0, gt=0)  # m/s: the fastest drive direct alignment searches
     # where the road's halves disagree, the whole road's peaks are candidates for the drive,
     # weighed against the filter's prediction: this is the chance that the true drive is
-    # among them (Tesla drive, frames 20-130: in about 6 of 10 such frames one of the 3 is
-    # within 1 m/s of the speed that the frames around them read)
-    direct_detect: float = option(0.6, 0, 1)
+    # among them (Tesla drive: in 17 of 31 such frames one of the 3 lies within 1 m/s of
+    # the speed written around them)
+    direct_detect: float = option(0.55, 0, 1)
 
 
 @dataclass
@@ -746,7 +746,7 @@ class Ego(Stage):
         samples = np.array([camera_to_ego(cam, m, dt) for m in rm.samples]).reshape(-1, 2)
         # half-sample spread / √2 is the full sample's; floors for the model's own error
         spread = samples.std(axis=0) / math.sqrt(2) if len(samples) >= 3 else np.array([1.0, 0.05])
-        self.readings = [r for r in self.readings if r[0] >= f.index - 8] + [(f.index, speed)]
+        self.readings = [r for r in self.readings if r[0] >= f.index - 8] + [(f.index, speed)]  # ~1 s at 10 Hz
         var = np.maximum(spread, [max(0.15, reading_scatter(self.readings)), 0.003]) ** 2
         return EgoEstimate(speed, yaw_rate, rm.motion, rm.inliers, "mono"), var
 
