@@ -314,7 +314,8 @@ def evaluate_kitti2015(root: Path, args: argparse.Namespace, boxes_for: BoxSourc
 
 def evaluate_kitti_raw(root: Path, args: argparse.Namespace, boxes_for: BoxSource, used: list) -> dict:
     from twin.calib import load as load_calib
-    from twin.lifting import height_sigmas, lift_ground, occluded_bottom, size_priors
+    from twin.lifting import height_sigmas, lift_ground, occluded_bottom, plane_pitch_sigma, size_priors
+    from twin.stages.lift import LiftConfig
 
     proj, cal_file = velodyne_projection(root.parent)
     images = sorted((root / "image_02" / "data").glob("*.png"))
@@ -348,8 +349,10 @@ def evaluate_kitti_raw(root: Path, args: argparse.Namespace, boxes_for: BoxSourc
         plane = planes.get(img_path.stem)
         cls = [b.cls for b in bxs]
         # a drive, not stills: no pitch pooled from the frame's vehicles (as the lift stage)
+        lc = LiftConfig()
+        pitch_sigma = plane_pitch_sigma(plane.pitch_sigma if plane else None, lc.pitch_sigma, lc.pitch_spread)
         lifted = lift_ground(plane.camera if plane else camera, arr, size_priors(cls), arr[:, 3] >= h - 2,
-                             height_sigma=height_sigmas(cls))
+                             pitch_sigma=pitch_sigma, height_sigma=height_sigmas(cls))
         z = lifted["near_depth"]
         ok = np.isfinite(z) & (z > 0)
         occ = occluded_bottom(arr)
