@@ -25,6 +25,15 @@ def test_kitti_object_calib(tmp_path):
     assert c.camera.height == calib.KITTI_CAMERA_HEIGHT
 
 
+def test_a_kitti_file_made_for_other_frames_is_one_clear_error(tmp_path):
+    """A KITTI file (1242x375, which it does not record) given for 1280x960 video: its
+    principal point lies far off these frames' centre."""
+    p = tmp_path / "000000.txt"
+    p.write_text(KITTI_OBJECT)
+    with pytest.raises(InputError, match=r"1280x960 frames: it was made for frames of another size"):
+        calib.load(p, 1280, 960)
+
+
 def test_kitti_tracking_and_raw_formats(tmp_path):
     tracking = tmp_path / "0001.txt"
     tracking.write_text(KITTI_OBJECT.replace("P2:", "P2").replace("R0_rect:", "R_rect"))

@@ -25,6 +25,7 @@ from .errors import InputError
 from .geometry import Camera, Intrinsics, StereoRig, mounting_rotation, transform
 
 KITTI_CAMERA_HEIGHT = 1.65
+OFF_CENTRE = 0.25  # of the frame's width/height: farther, a principal point is not these frames'
 
 
 @dataclass(frozen=True)
@@ -75,7 +76,13 @@ def read_kv(path: Path) -> dict[str, np.ndarray]:
 
 def _from_projection(P: np.ndarray, width: int, height: int, right: np.ndarray | None) -> Calibration:
     P = P.reshape(3, 4)
-    intr = Intrinsics(float(P[0, 0]), float(P[1, 1]), float(P[0, 2]), float(P[1, 2]), width, height)
+    cx, cy = float(P[0, 2]), float(P[1, 2])
+    intr = Intrinsics(float(P[0, 0]), float(P[1, 1]), cx, cy, width, height)
+    # KITTI files do not record their image size; a principal point far off the centre of
+    # these frames says the file was made for frames of another size
+    if abs(cx - width / 2) > OFF_CENTRE * width or abs(cy - height / 2) > OFF_CENTRE * height:
+        raise ValueError(f"its principal point ({cx:.1f}, {cy:.1f}) lies far off the centre of the "
+                         f"{width}x{height} frames: it was made for frames of another size")
     cam = Camera.mounted(intr, KITTI_CAMERA_HEIGHT)
     baseline = None
     if right is not None:
