@@ -132,21 +132,11 @@ def rename_and_check(raw_onnx: Path, model_json: Path, out_onnx: Path) -> None:
 
 
 def write_provenance(tgz: Path, files: dict[str, Path]) -> dict:
-    model_meta = json.loads(files[MODEL_JSON].read_text())
-    prov = {
-        "model": "MobileNetV3 CenterNet (512x512, COCO-80)",
-        "onnx_file": OUT_ONNX.name,
-        "onnx_sha256": ex.sha256_file(OUT_ONNX),
-        "onnx_size_bytes": OUT_ONNX.stat().st_size,
-        "source": ex.source_provenance(tgz, files, MODEL_JSON, MODEL_BIN),
-        "license": {
-            "package": "MIT",
-            "package_copyright": files[ex.LICENSE_FILE].read_text().splitlines()[2].strip(),
-            "package_license_file": "LICENSE (MIT text, in the npm package)",
-            "upstream": model_meta.get("generatedBy"),
-            "note": ("the npm package carries only its MIT LICENSE; the upstream network's own terms "
-                     "are those of the repository its generatedBy field names"),
-        },
+    upstream = json.loads(files[MODEL_JSON].read_text()).get("generatedBy")
+    prov = ex.package_provenance(
+        "MobileNetV3 CenterNet (512x512, COCO-80)", OUT_ONNX, tgz, files, MODEL_JSON, MODEL_BIN, upstream,
+        "the npm package carries only its MIT LICENSE; the upstream network's own terms are those of the "
+        "repository its generatedBy field names") | {
         "conversion": ex.conversion_provenance("tf2onnx --tfjs, after split_fused_ops",
                                                "assets/models/export_centernet.py"),
         "input": {"name": "image", "shape": [1, INPUT_SIZE, INPUT_SIZE, 3], "dtype": "float32",

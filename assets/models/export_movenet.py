@@ -72,21 +72,11 @@ def rename_and_check(raw_onnx: Path, model_json: Path, out_onnx: Path) -> None:
 
 
 def write_provenance(tgz: Path, files: dict[str, Path]) -> dict:
-    model_meta = json.loads(files[MODEL_JSON].read_text())
-    prov = {
-        "model": "MoveNet SinglePose Lightning v4 (192x192, 17 COCO keypoints)",
-        "onnx_file": OUT_ONNX.name,
-        "onnx_sha256": ex.sha256_file(OUT_ONNX),
-        "onnx_size_bytes": OUT_ONNX.stat().st_size,
-        "source": ex.source_provenance(tgz, files, MODEL_JSON, MODEL_BIN),
-        "license": {
-            "package": "MIT",
-            "package_copyright": files[ex.LICENSE_FILE].read_text().splitlines()[2].strip(),
-            "package_license_file": "LICENSE (MIT text, in the npm package)",
-            "upstream": model_meta.get("generatedBy"),
-            "note": ("the npm package carries only its MIT LICENSE; Google publishes MoveNet under "
-                     "Apache-2.0 at the address its generatedBy field names"),
-        },
+    upstream = json.loads(files[MODEL_JSON].read_text()).get("generatedBy")
+    prov = ex.package_provenance(
+        "MoveNet SinglePose Lightning v4 (192x192, 17 COCO keypoints)", OUT_ONNX, tgz, files, MODEL_JSON,
+        MODEL_BIN, upstream, "the npm package carries only its MIT LICENSE; Google publishes MoveNet under "
+        "Apache-2.0 at the address its generatedBy field names") | {
         "conversion": ex.conversion_provenance("tf2onnx --tfjs, after export_centernet.split_fused_ops",
                                                "assets/models/export_movenet.py"),
         "input": {"name": "image", "shape": [1, INPUT_SIZE, INPUT_SIZE, 3], "dtype": "int32",

@@ -280,6 +280,26 @@ def source_provenance(tgz: Path, files: dict[str, Path], model_json: str, model_
             "tfjs_generatedBy": meta.get("generatedBy"), "tfjs_convertedBy": meta.get("convertedBy"), **extra}
 
 
+def package_provenance(model: str, out_onnx: Path, tgz: Path, files: dict[str, Path], model_json: str,
+                       model_bin: str, upstream: str | None, note: str, **source_extra) -> dict:
+    """The provenance's head: the model, its ONNX file, the npm source and the licences
+    (the package's MIT text, with its copyright line; the upstream network's, ``note``)."""
+    return {
+        "model": model,
+        "onnx_file": out_onnx.name,
+        "onnx_sha256": sha256_file(out_onnx),
+        "onnx_size_bytes": out_onnx.stat().st_size,
+        "source": source_provenance(tgz, files, model_json, model_bin, **source_extra),
+        "license": {
+            "package": "MIT",
+            "package_copyright": files[LICENSE_FILE].read_text().splitlines()[2].strip(),
+            "package_license_file": "LICENSE (MIT text, in the npm package)",
+            "upstream": upstream,
+            "note": note,
+        },
+    }
+
+
 def conversion_provenance(tool: str, script: str, **extra) -> dict:
     """The provenance's ``conversion`` part: the tool and the versions it ran with."""
     import google.protobuf
@@ -356,23 +376,12 @@ def rename_and_check(raw_onnx: Path, model_json: Path, out_onnx: Path) -> tuple[
 
 def write_provenance(tgz: Path, files: dict[str, Path], input_spec: dict,
                      output_specs: list[dict]) -> dict:
-    license_text = files[LICENSE_FILE].read_text()
-    prov = {
-        "model": "NanoDet-m (416x416, COCO-80)",
-        "onnx_file": OUT_ONNX.name,
-        "onnx_sha256": sha256_file(OUT_ONNX),
-        "onnx_size_bytes": OUT_ONNX.stat().st_size,
-        "source": source_provenance(tgz, files, MODEL_JSON, MODEL_BIN,
-                                    weights_storage="float16 in nanodet.bin, float32 in the ONNX"),
-        "license": {
-            "package": "MIT",
-            "package_copyright": license_text.splitlines()[2].strip(),
-            "package_license_file": "LICENSE (MIT text, in the npm package)",
-            "upstream": "NanoDet by RangiLyu (https://github.com/RangiLyu/nanodet), Apache-2.0",
-            "note": ("the npm package carries only its MIT LICENSE; the Apache-2.0 attribution of "
-                     "the upstream network comes from the model's generatedBy field and the "
-                     "upstream repository"),
-        },
+    prov = package_provenance(
+        "NanoDet-m (416x416, COCO-80)", OUT_ONNX, tgz, files, MODEL_JSON, MODEL_BIN,
+        "NanoDet by RangiLyu (https://github.com/RangiLyu/nanodet), Apache-2.0",
+        "the npm package carries only its MIT LICENSE; the Apache-2.0 attribution of the upstream network "
+        "comes from the model's generatedBy field and the upstream repository",
+        weights_storage="float16 in nanodet.bin, float32 in the ONNX") | {
         "conversion": conversion_provenance(
             "tf2onnx --tfjs", "assets/models/export_nanodet.py", numpy_product_alias=True,
             renamed="input_1:0 -> image; Identity*:0 -> cls_s{8,16,32} / box_s{8,16,32}"),
