@@ -28,11 +28,12 @@ def main() -> None:
     ap.add_argument("frames_dir")
     ap.add_argument("--frames", type=int, default=30)
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--no-read", action="store_true", help="leave the numbers unread (the classifier's values)")
     args = ap.parse_args()
 
     from twin.sources import list_images, read_image
     from twin.stages.sign_proposals import crops, propose
-    from twin.stages.signs import Signs
+    from twin.stages.signs import Signs, SignsConfig
 
     files = list_images(Path(args.frames_dir))[:args.frames]
     if not files:
@@ -41,7 +42,7 @@ def main() -> None:
     for f in files:
         img = read_image(f)
         images.append(cv2.resize(img, (1280, round(img.shape[0] * 1280 / img.shape[1])), interpolation=cv2.INTER_AREA))
-    stage = Signs()
+    stage = Signs(SignsConfig(read_values=not args.no_read))
     c = stage.config
     times: dict[str, list[float]] = {"propose": [], "classify": [], "stills": [], "video": []}
     counts, read = [], []

@@ -14,7 +14,10 @@
    ``kind``, ``value``, ``unit`` and ``text``. What found a proposal bounds what it can
    be: paint holds no US white plate, a white plate with writing nothing else (the
    excluded classes' probability goes to the background); on a detector's stop sign the
-   detector's score is a second witness of "stop" (noisy-OR). In a video most proposals
+   detector's score is a second witness of "stop" (noisy-OR). The number on a speed
+   limit is read as text (:mod:`twin.stages.sign_values`, PP-OCRv4's recogniser decoded
+   against the values signs show): where it reads one, its reading takes the place of
+   the classifier's among the values, in proportion to how surely it reads one. In a video most proposals
    are where they were a frame ago (façades, parked cars, the signs themselves): one that
    overlaps a proposal of the last frame by ``reuse_iou`` takes over its probabilities,
    for at most ``refresh`` frames before it is read again, so the classifier runs on what
@@ -50,6 +53,8 @@ from twin.synth.sign_art import sign_text
 
 from .detectors.nanodet import nms_per_class, open_checked
 from .sign_proposals import DETECTOR, PAINT, PLATE, crops, propose, refine
+from .sign_values import DEFAULT_MODEL as OCR_MODEL
+from .sign_values import ValueReader
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "assets" / "models" / "signs-cnn.onnx"
 
@@ -72,6 +77,10 @@ class SignsConfig(StageConfig):
     reuse_iou: float = option(0.7, 0, 1)  # a proposal this close to one of the last frame takes its class ...
     refresh: int = option(3, 0)  # ... for at most this many frames in a row (0: classify every proposal each frame)
     threads: int = option(2, 1)  # classifier threads
+    read_values: bool = True  # read speed-limit numbers with the text recogniser (else the classifier's value)
+    read_px: int = option(20, 4)  # ... on signs at least this tall, px
+    read_share: float = option(0.2, 0, 1)  # ... that are a speed limit with this share of their sign probability
+    ocr_model: str = ""  # its ONNX file (default: the bundled assets/models/ppocr-rec.onnx)
 
 
 class SignClassifier:
@@ -92,6 +101,18 @@ class SignClassifier:
                                  for n in self.classes], np.float32)
         #: the US white-plate classes: what a white-plate proposal can be, and a paint one cannot
         self.plate = np.array([n.startswith("us_limit") or n == "us_plate" for n in self.classes])
+        #: whether each class shows a number: 1 a speed limit, 0.5 an end of limit (an
+        #: end of all limits shows none), 0 the rest and the background
+        self.shows_number = np.array([0.0 if n == "background" else 1.0 if self.kinds[n]["kind"] == "speed_limit"
+                                      else 0.5 if self.kinds[n]["kind"] == "end_of_limit" else 0.0
+                                      for n in self.classes])
+        #: the speed limits of each unit: (unit, their class indices, their values)
+        self.limits = []
+        for unit in ("km/h", "mph"):
+            idx = [i for i, n in enumerate(self.classes) if n != "background"
+                   and self.kinds[n]["kind"] == "speed_limit" and self.kinds[n]["unit"] == unit]
+            if idx:
+                self.limits.append((unit, np.array(idx), tuple(int(self.kinds[self.classes[i]]["value"]) for i in idx)))
 
     def allowed(self, probs: np.ndarray, family: np.ndarray) -> np.ndarray:
         """``probs (N, K)`` with the classes a proposal of its ``family (N,)`` cannot be
@@ -134,6 +155,43 @@ class SignClassifier:
         return self.session.run(None, {"crops": np.ascontiguousarray(batch, np.float32)})[0]
 
 
+#: share of speed limits whose number is not read (GTSRB crops: 3 of 24 read under 0.25,
+#: two of them blurred by motion); a number read where a kind shows none weighs the same
+NUMBER_MISSED = 0.1
+
+
+def with_values(probs: np.ndarray, limits: list, rows: np.ndarray, read, shows: np.ndarray) -> np.ndarray:
+    """``probs (N, K)`` with the number on the signs of ``rows (N,)`` read as text.
+
+    ``limits`` are :attr:`SignClassifier.limits`; ``read(rows, values, unit)`` gives
+    ``(len(rows), V)`` reading probabilities (:meth:`ValueReader.read`, a row sums to at
+    most 1: how surely the crop shows one of the values). Each row is read in the unit
+    it most likely shows. Within that unit the classifier's distribution over the values
+    is mixed with the reading, which weighs as much as it sums to (a sure reading replaces
+    the classifier's value, an unreadable crop leaves it). Across kinds the reading is
+    evidence too: ``shows (K,)`` is 1 for a class that shows a number, 0 for one that shows
+    none (and the background), 0.5 where either may be; a class's probability is scaled
+    by how likely the reading is under it (:data:`NUMBER_MISSED`), the row's sum kept."""
+    out = probs.astype(np.float64)
+    masses = np.stack([probs[:, idx].sum(axis=1) for _, idx, _ in limits])
+    unit_of = masses.argmax(axis=0)
+    e = NUMBER_MISSED
+    for k, (unit, idx, values) in enumerate(limits):
+        r = np.flatnonzero(rows & (unit_of == k))
+        if not len(r):
+            continue
+        q = read(r, values, unit)
+        seen = q.sum(axis=1, keepdims=True)
+        mass = masses[k, r][:, None]
+        within = out[np.ix_(r, idx)] / np.maximum(mass, 1e-12)
+        out[np.ix_(r, idx)] = mass * ((1.0 - seen) * within + q)
+        like = shows[None, :] * (e + (1 - e) * seen) + (1 - shows[None, :]) * (1 - (1 - e) * seen)
+        total = out[r].sum(axis=1, keepdims=True)
+        scaled = out[r] * like
+        out[r] = scaled * total / np.maximum(scaled.sum(axis=1, keepdims=True), 1e-12)
+    return out.astype(probs.dtype)
+
+
 def one_per_sign(boxes: np.ndarray, score: np.ndarray, overlap: float) -> np.ndarray:
     """Indices of the boxes kept, best first: a box overlapping a better one (IoU above
     ``overlap``, or lying mostly inside it or around it) is the same sign."""
@@ -147,6 +205,7 @@ class Looks:
     boxes: np.ndarray  # (M, 4) xyxy px
     probs: np.ndarray  # (M, K) class probabilities
     age: np.ndarray  # (M,) frames since each was last classified
+    read: np.ndarray  # (M,) whether its number has been read (a speed limit's value) since
 
 
 @dataclass
@@ -227,6 +286,12 @@ class Signs(Stage):
         super().__init__(config)
         c = self.config
         self.net = SignClassifier(c.model or DEFAULT_MODEL, c.threads)
+        self.reader = None
+        if c.read_values:
+            try:
+                self.reader = ValueReader(c.ocr_model or OCR_MODEL)
+            except (FileNotFoundError, ValueError) as e:
+                raise InputError(f"signs: {e}") from None
         self.tracker = SignTracker(c.match_iou, c.max_age)
         self.looks: Looks | None = None
 
@@ -254,22 +319,54 @@ class Signs(Stage):
         cand, family, coco = cand[ok], family[ok], coco[ok]
         probs = np.zeros((len(cand), len(self.net.classes)), np.float32)
         age = np.zeros(len(cand), np.int64)
+        read = np.zeros(len(cand), bool)
         fresh = np.ones(len(cand), bool)
         if known is not None and len(known.boxes) and len(cand):
             iou = box_iou(cand, known.boxes)
             j = iou.argmax(axis=1)
             reuse = (iou[np.arange(len(cand)), j] >= c.reuse_iou) & (known.age[j] < c.refresh)
-            probs[reuse], age[reuse] = known.probs[j[reuse]], known.age[j[reuse]] + 1
+            probs[reuse], age[reuse], read[reuse] = known.probs[j[reuse]], known.age[j[reuse]] + 1, known.read[j[reuse]]
             fresh = ~reuse
-        probs[fresh] = self.net.allowed(self.net(crops(image, cand[fresh], self.net.size, c.pad)), family[fresh])
-        looks = Looks(cand.copy(), probs.copy(), age)  # the classifier's own reading, before the detector's
-        probs = self.net.with_detector(probs, coco)
-        _, score, sign = self.net.decide(probs)
-        ok = sign & (score >= c.min_score)
-        boxes, probs, score = cand[ok], probs[ok], score[ok]
-        keep = one_per_sign(boxes, score, c.overlap)
-        boxes = np.array([refine(image, b, c.chroma, c.share) for b in boxes[keep]]).reshape(-1, 4)
+        probs[fresh] = self.classify(image, cand[fresh], family[fresh])
+        fused = self.net.with_detector(probs, coco)
+        _, score, sign = self.net.decide(fused)
+        ok = np.flatnonzero(sign & (score >= c.min_score))
+        ok = ok[one_per_sign(cand[ok], score[ok], c.overlap)]
+        # numbers are read on the signs kept, once per look: reading changes no kind, so
+        # which proposals are signs does not depend on it
+        new = ok[~read[ok]]
+        probs[new] = self.read_values(image, cand[new], probs[new])
+        fused[new] = self.net.with_detector(probs[new], coco[new])
+        read[new] = True
+        looks = Looks(cand.copy(), probs.copy(), age, read)  # the classifier's own reading, before the detector's
+        boxes = np.array([refine(image, b, c.chroma, c.share) for b in cand[ok]]).reshape(-1, 4)
+        return boxes, fused[ok], cand, looks
         return boxes, probs[keep], cand, looks
+
+    def classify(self, image: np.ndarray, boxes: np.ndarray, family: np.ndarray | None = None) -> np.ndarray:
+        """The classifier's class probabilities ``(N, K)`` of the signs in ``boxes``
+        (``(N, 4)`` px), less what a proposal of its ``family`` cannot be (None: anything)."""
+        probs = self.net(crops(image, boxes, self.net.size, self.config.pad))
+        return probs if family is None else self.net.allowed(probs, family)
+
+    def read_values(self, image: np.ndarray, boxes: np.ndarray, probs: np.ndarray) -> np.ndarray:
+        """``probs (N, K)`` of ``boxes`` with the numbers on them read as text
+        (:func:`with_values`) where a box is a sign at least ``read_px`` tall that may be a
+        speed limit (``read_share`` of its sign probability); unchanged without
+        :attr:`reader`."""
+        if self.reader is None or not len(probs):
+            return probs
+        net = self.net
+        _, _, sign = net.decide(probs)
+        limit = sum(probs[:, idx].sum(axis=1) for _, idx, _ in net.limits)
+        share = limit / np.maximum(probs.sum(axis=1) - probs[:, net.background], 1e-9)
+        rows = sign & (share >= self.config.read_share) & (boxes[:, 3] - boxes[:, 1] >= self.config.read_px)
+        reader = self.reader
+
+        def read(r, values, unit):
+            return reader.read(image, boxes[r], values, plate=unit == "mph")
+
+        return with_values(probs, net.limits, rows, read, net.shows_number)
 
     def process(self, ctx: Context) -> dict:
         c = self.config

@@ -242,13 +242,92 @@ def test_eval_gtsrb_on_real_crops():
     rc, out, err = _eval(str(data_path("gtsrb")))
     assert rc == 0, err
     m = json.loads(out.strip().splitlines()[-1])
-    # measured 2026-12-17 with the bundled model: accuracy 0.667, kind accuracy 0.905
-    assert m["crops"] >= 42 and m["accuracy"] >= 0.6 and m["kind_accuracy"] >= 0.85
+    # measured 2026-12-22: accuracy 0.881, kind accuracy 0.905 (0.619 / 0.857 without reading the numbers)
+    assert m["crops"] >= 42 and m["accuracy"] >= 0.8 and m["kind_accuracy"] >= 0.85
 
 
 def test_eval_gtsdb_on_real_frames():
     rc, out, err = _eval(str(data_path("gtsdb")))
     assert rc == 0, err
     m = json.loads(out.strip().splitlines()[-1])
-    # measured 2026-12-17: recall 0.39, precision 0.81, stop 0.53, speed limits 0.65 (value 0.73)
+    # measured 2026-12-22: recall 0.41, precision 0.84, stop 0.53, speed limits 0.65 (value 0.91; 0.73 unread)
     assert m["frames"] >= 38 and m["stop_recall"] >= 0.45 and m["precision"] >= 0.7 and m["speed_limit_recall"] >= 0.5
+    assert m["speed_limit_value_accuracy"] >= 0.85
+
+
+def test_ctc_likelihood_sums_the_alignments():
+    from twin.stages.sign_values import ctc_log_likelihood
+
+    p = np.array([[0.5, 0.3, 0.2], [0.4, 0.4, 0.2]])  # two columns over blank, "a", "b"
+    lp = np.log(p)
+    got = np.exp(ctc_log_likelihood(lp, [[1], [1, 2], [1, 1]]))
+    # "a": a-, -a, aa; "ab": ab; "aa" needs a blank between, three columns
+    assert got[0] == pytest.approx(0.3 * 0.4 + 0.5 * 0.4 + 0.3 * 0.4)
+    assert got[1] == pytest.approx(0.3 * 0.2)
+    assert got[2] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_a_sure_reading_replaces_the_value_and_none_leaves_it():
+    from twin.stages.signs import with_values
+
+    net = Signs().net
+    k = len(net.classes)
+    i50, i80, stop = (net.classes.index(n) for n in ("limit_50", "limit_80", "stop"))
+    p = np.zeros((3, k))
+    p[:, i50], p[:, stop], p[:, net.background] = 0.6, 0.2, 0.2
+    unit, idx, values = net.limits[0]
+    sure = np.zeros(len(values))
+    sure[values.index(80)] = 0.99
+    readings = np.stack([sure, np.zeros(len(values)), sure])
+
+    def read(rows, vals, u):
+        assert u == unit and vals == values
+        return readings[rows]
+
+    out = with_values(p, net.limits, np.array([True, True, False]), read, net.shows_number)
+    np.testing.assert_allclose(out.sum(axis=1), p.sum(axis=1))
+    assert out[0].argmax() == i80 and out[0, idx].sum() > p[0, idx].sum()  # a number: a speed limit, more surely
+    assert out[1, i50] > 0 and out[1, idx].sum() < 0.5 * p[1, idx].sum()  # no number: less likely a speed limit
+    assert out[1, i80] == 0
+    np.testing.assert_allclose(out[2], p[2])  # not read
+
+
+@pytest.mark.parametrize("name,value,plate", [("limit_80", 80, False), ("limit_120", 120, False),
+                                              ("us_limit_45", 45, True)])
+def test_the_number_of_a_drawn_sign_is_read(name, value, plate):
+    from twin.stages.sign_values import ValueReader
+
+    net = Signs().net
+    values = next(v for u, _, v in net.limits if u == ("mph" if plate else "km/h"))
+    img = scene_with(name, 56, (300, 80), seed=2)
+    box = np.array([[300, 80, 356, 136]], float)
+    q = ValueReader().read(img, box, values, plate=plate)[0]
+    assert values[int(q.argmax())] == value and q.max() > 0.5
+    q = ValueReader().read(scene_with("stop", 56, (300, 80), seed=2), box, values)[0]
+    assert q.sum() < 0.1  # a sign without a number
+
+
+def test_a_number_is_read_once_per_look(monkeypatch):
+    stage = Signs()
+    calls = []
+    real = stage.reader.read
+    monkeypatch.setattr(stage.reader, "read", lambda *a, **k: calls.append(1) or real(*a, **k))
+    img = scene_with("limit_60", 48, (400, 60), seed=3)
+    *_, looks = stage.find(img)
+    assert len(calls) == 1 and looks.read.sum() == 1
+    for _ in range(3):  # the look is taken over: its reading too
+        boxes, probs, _, looks = stage.find(img, known=looks)
+    assert len(calls) == 1
+    best, _, _ = stage.net.decide(probs[:1])
+    assert stage.net.classes[int(best[0])] == "limit_60"
+    *_, looks = stage.find(img, known=looks)  # classified afresh after refresh frames: read again
+    assert len(calls) == 2
+
+
+def test_the_signs_stage_refuses_a_missing_text_model(tmp_path):
+    from twin.errors import InputError
+    from twin.stages.signs import SignsConfig
+
+    with pytest.raises(InputError, match="signs: model not found"):
+        Signs(SignsConfig(ocr_model=str(tmp_path / "none.onnx")))
+    assert Signs(SignsConfig(read_values=False)).reader is None

@@ -119,6 +119,7 @@ def run_gtsdb(data: Path, args: argparse.Namespace) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         calib = args.calib or nominal_calibration(images, Path(tmp) / "nominal.yaml")
         source = open_source(images, calib)
+        source.as_stills()  # GTSDB's frames are unrelated pictures: no track or look carries over
         summary = Runner(source, Path(tmp) / "run", stages).run(progress=not args.quiet)
         frames = [json.loads(p.read_text()) for p in sorted((Path(tmp) / "run" / "frames").glob("*.json"))]
     per = {k: Counter() for k in KINDS}
@@ -188,11 +189,11 @@ def run_gtsrb(data: Path, args: argparse.Namespace) -> dict:
     import cv2
 
     from twin.stage import make_config
-    from twin.stages.sign_proposals import crops
-    from twin.stages.signs import DEFAULT_MODEL, SignClassifier, SignsConfig, describe
+    from twin.stages.sign_proposals import PAINT
+    from twin.stages.signs import Signs, SignsConfig, describe
 
-    cfg = make_config(SignsConfig, dict(s.split("=", 1) for s in args.set))
-    net = SignClassifier(cfg.model or DEFAULT_MODEL, cfg.threads)
+    stage = Signs(make_config(SignsConfig, dict(s.split("=", 1) for s in args.set)))
+    net = stage.net
     rows = read_gtsrb(data / "gt.csv")
     confusion: dict[str, Counter] = defaultdict(Counter)
     right = kind_right = 0
@@ -203,10 +204,12 @@ def run_gtsrb(data: Path, args: argparse.Namespace) -> dict:
         if img is None:
             raise InputError(f"{path}: not a readable image")
         t = time.perf_counter()
-        probs = net(crops(img, roi[None], net.size, cfg.pad))[0]
+        # GTSRB's classes are Germany's: no US white plate among them, as for a proposal from sign paint
+        probs = stage.classify(img, roi[None], np.array([PAINT]))
+        probs[:, net.background] = 0.0  # the crop is a sign: which one
+        probs = stage.read_values(img, roi[None], probs)
         took += time.perf_counter() - t
-        probs[net.background] = 0.0  # the crop is a sign: which one
-        called = net.classes[int(probs.argmax())]
+        called = net.classes[int(net.decide(probs)[0][0])]
         d = describe(called, net.kinds)
         truth = kind_of(cid)
         ok_kind = d["kind"] == truth
