@@ -802,6 +802,7 @@ class TrackParams:
     x_ref: float = 10.0
     alpha: float = 0.6  # weight of the new measurement in the smoothed coefficients
     keep: int = 8  # frames a reported track survives without a measurement (dashes, occlusions)
+    remember: int = 25  # ... and is remembered unreported after that, so a line seen again takes its id back
     min_hits: int = 4  # measurements before a track is reported (fewer at the start of a sequence)
     keep_unborn: int = 1  # frames in a row an unreported track may miss (a dashed line is not seen every frame)
     min_gap: float = 1.0  # m: reported lanes nearer than this over their shared range are one too many
@@ -858,8 +859,11 @@ def track_lanes(tracks: list[dict], fits: list[LaneFit], next_id: int, tp: Track
     lateral offset at ``x_ref``) and smoothed. A track is born (gets an id, is reported)
     after ``min_hits`` measurements, or fewer in the first frames of a sequence (``fresh``
     frames came before this one), so a still image still has lanes; an unborn track dies
-    after ``keep_unborn`` misses in a row, a born one after ``keep``. Reported lanes that come nearer than
-    ``min_gap`` to another (or cross it) give way to the better supported one; at most
+    after ``keep_unborn`` misses in a row; a born one is reported for ``keep`` misses and
+    remembered, unreported, for ``remember``, so that a line lost behind a car or between
+    worn dashes keeps its id when it is seen again. Reported lanes that come nearer than
+    ``min_gap`` to another (or cross it) give way to the better supported one, which does
+    not end the other track (it is reported again, with its id, when it wins); at most
     ``per_side`` each side of the ego, the nearest of them ``ego_left``/``ego_right``.
     Returns the tracks, the next free id and the tracks to report (plain dicts)."""
     if motion is not None and (motion[0] or motion[1]):
@@ -880,15 +884,13 @@ def track_lanes(tracks: list[dict], fits: list[LaneFit], next_id: int, tp: Track
         new_tracks.append(track_from(f, t["id"], c, t["hits"] + 1, 0))
     new_tracks += [track_from(f, None, np.asarray(f.coeffs), 1, 0) for fi, f in enumerate(fits) if fi not in f_used]
     for ti, t in enumerate(tracks):
-        if ti not in t_used and t["misses"] + 1 <= (tp.keep if t["id"] is not None else tp.keep_unborn):
+        if ti not in t_used and t["misses"] + 1 <= (max(tp.keep, tp.remember) if t["id"] is not None else tp.keep_unborn):
             new_tracks.append(dict(t, misses=t["misses"] + 1, confidence=t["confidence"] * 0.6))
     need = min(tp.min_hits, fresh + 1)
     for t in sorted(new_tracks, key=lambda t: -t["hits"]):
         if t["id"] is None and t["hits"] >= need:
             t["id"], next_id = next_id, next_id + 1
-    born = _tidy([t for t in new_tracks if t["id"] is not None], tp)
-    keep = {id(t) for t in born}
-    new_tracks = [t for t in new_tracks if t["id"] is None or id(t) in keep]
+    born = _tidy([t for t in new_tracks if t["id"] is not None and t["misses"] <= tp.keep], tp)
     new_tracks.sort(key=lambda t: -_y_at(t["coeffs"], tp.x_ref))
     return new_tracks, next_id, sorted(born, key=lambda t: -_y_at(t["coeffs"], tp.x_ref))
 

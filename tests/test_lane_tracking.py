@@ -49,6 +49,29 @@ def test_a_flicker_never_gets_an_id_and_a_lost_lane_dies():
     assert [len(r) for r in out[-4:]] == [1, 1, 0, 0]  # coasts two frames, then gone
 
 
+def test_a_line_seen_again_takes_its_id_back():
+    tp = lg.TrackParams(min_hits=2, keep=2, remember=6)
+    seen = [[fit(1.8), fit(-1.8)] for _ in range(4)]
+    out = run_frames(seen + [[fit(1.8)]] * 4 + seen, tp)  # the right line hidden 4 frames
+    right = [[t["id"] for t in r if t["coeffs"][0] < 0] for r in out]
+    assert right[6] == [] and right[8] == right[0]  # not reported while lost, then the same id
+    out = run_frames(seen + [[fit(1.8)]] * 8 + seen, tp)  # hidden longer than remembered
+    right = [[t["id"] for t in r if t["coeffs"][0] < 0] for r in out]
+    assert right[-1] and right[-1] != right[0]
+
+
+def test_a_lane_left_unreported_keeps_its_id():
+    # three lines right of the ego, two reported a side: the outermost waits with its id
+    tp = lg.TrackParams(min_hits=2, keep=1, per_side=2)
+    three = [fit(1.8), fit(-1.8), fit(-5.4), fit(-9.0)]
+    out = run_frames([three] * 4 + [[fit(1.8), fit(-5.4), fit(-9.0)]] * 3, tp)
+    first = {round(t["coeffs"][0]): t["id"] for t in out[3]}
+    assert -9 not in first
+    later = {round(t["coeffs"][0]): t["id"] for t in out[-1]}
+    # born with the others in the first frame (id 3) while unreported, not born again
+    assert later.get(-9) == 3 and 3 not in first.values()
+
+
 def test_ego_motion_carries_the_tracks():
     # a straight line 2 m left; the ego turns left by 0.05 rad while driving 5 m: in the
     # new ego frame the line leans right (negative heading) and sits nearer at x = 10
