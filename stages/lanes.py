@@ -232,7 +232,7 @@ class Lanes(Stage):
             m &= ~hidden
         mask[v0:] = m.astype(np.uint8) * 255
         small = cv2.resize(image, (W, H), interpolation=cv2.INTER_AREA)[v0:]
-        return mask, cv2.cvtColor(small, cv2.COLOR_BGR2HLS), np.nonzero(m)
+        return mask, cv2.cvtColor(small, cv2.COLOR_BGR2HLS), lg.pixels_of(m)
 
     def detect(self, image: np.ndarray, camera: Camera, boxes: np.ndarray | None = None,
                ground: Camera | None = None, carried: np.ndarray | None = None) -> Detection:
@@ -278,6 +278,7 @@ class Lanes(Stage):
         the one whose ground the fits lie on."""
         c = self.config
         region = self._region
+        fits = lg.keep_nearest(fits, c.max_per_side)  # only those reported are described
         for f in fits:
             idx = f.index
             f.color = lg.lane_color(hls_px[idx], self.mask_params)
@@ -285,7 +286,6 @@ class Lanes(Stage):
             f.style = "double" if f.double else self._style(f, x_vis, rows[idx], camera)
             fit_q = float(np.clip(1.0 - f.residual / 0.25, 0.2, 1.0))
             f.confidence = float(np.clip((0.25 + min(1.0, f.support / 0.5) * 0.75) * fit_q, 0.0, 1.0))
-        fits = lg.keep_nearest(fits, c.max_per_side)
         lg.assign_sides(fits)
         return fits
 

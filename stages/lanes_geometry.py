@@ -52,6 +52,7 @@ horizontal in the image (the far part of sharp curves, R < ~500 m).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import cv2
@@ -80,6 +81,14 @@ class RoadRegion:
     footprint: "Footprint"  # nearest visible ground x per lateral position
 
 
+@functools.lru_cache(maxsize=8)
+def _grid(x_min: float, x_max: float, n: int) -> np.ndarray:
+    """``np.linspace(x_min, x_max, n)``, made once (read-only: it is shared)."""
+    xs = np.linspace(x_min, x_max, n)
+    xs.flags.writeable = False
+    return xs
+
+
 @dataclass(frozen=True)
 class Footprint:
     """Nearest ground x the region sees at each lateral position (bins of ``step`` m from
@@ -91,7 +100,7 @@ class Footprint:
 
     def x_start(self, coeffs: np.ndarray, x_min: float, x_max: float, n: int = 120) -> float:
         """Nearest x at which the lane y(x) is in view (x_max if never)."""
-        xs = np.linspace(x_min, x_max, n)
+        xs = _grid(x_min, x_max, n)
         ys = coeffs[0] + coeffs[1] * xs + coeffs[2] * xs * xs
         i = np.floor((ys - self.y0) / self.step).astype(np.int64)
         ok = (i >= 0) & (i < len(self.near_x))
@@ -237,7 +246,7 @@ def classical_mask(image: np.ndarray, region: RoadRegion, p: MaskParams,
     if hidden is not None:
         m &= ~hidden
     mask[v0:] = m.view(np.uint8) * 255
-    return mask, hls, np.nonzero(m)
+    return mask, hls, pixels_of(m)
 
 
 def _vertical_ridge(light: np.ndarray, contrast: float, step: int = 2) -> np.ndarray:
@@ -252,12 +261,17 @@ def _vertical_ridge(light: np.ndarray, contrast: float, step: int = 2) -> np.nda
     return (L - np.maximum(up, down)) > contrast
 
 
+def pixels_of(m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``np.nonzero`` of a 2D mask, row by row, ten times faster (it runs on the flat array)."""
+    return np.divmod(np.flatnonzero(m), m.shape[1])
+
+
 def continuity_filter(m: np.ndarray, slope: np.ndarray, step: int = 2, return_pixels: bool = False):
     """Keep mask pixels continued ``step`` rows above or below along the lane direction
     (towards the forward vanishing point, one column of slack): paint is elongated along
     the road, clutter from vehicles and texture mostly is not."""
     h, w = m.shape
-    rr, cc = np.nonzero(m)
+    rr, cc = pixels_of(m)
     if len(rr) == 0:
         return (m, (rr, cc)) if return_pixels else m
     md = m.copy()
@@ -363,6 +377,29 @@ def _cells(x: np.ndarray, y: np.ndarray, p: FitParams,
     return (u // nb + 0.5) * p.cell + p.x_min, (u % nb + 0.5) * p.bin - p.y_half, w
 
 
+def _n_cells(x: np.ndarray, cell: float) -> int:
+    """How many ``cell``-long stretches of x the points occupy."""
+    if not len(x):
+        return 0
+    k = np.floor(x / cell).astype(np.int64)
+    return int(np.count_nonzero(np.bincount(k - k.min())))
+
+
+def _solve3(m: np.ndarray, v: np.ndarray) -> np.ndarray | None:
+    """``m⁻¹ v`` for a 3x3 ``m`` by Cramer's rule (np.linalg.solve costs ten times more
+    on so small a system, solved once per lane and iteration); None where ``m`` is singular."""
+    (a, b, c), (d, e, f), (g, h, i) = m.tolist()
+    x, y, z = v.tolist()
+    ei_fh, di_fg, dh_eg = e * i - f * h, d * i - f * g, d * h - e * g
+    det = a * ei_fh - b * di_fg + c * dh_eg
+    if not np.isfinite(det) or det == 0.0:
+        return None
+    yi_fz, dz_yg, ez_yh = y * i - f * z, d * z - y * g, e * z - y * h
+    return np.array([x * ei_fh - b * yi_fz + c * (y * h - e * z),
+                     a * yi_fz - x * di_fg + c * dz_yg,
+                     a * ez_yh - b * dz_yg + x * dh_eg]) / det
+
+
 def _search_shape(cx: np.ndarray, cy: np.ndarray, cw: np.ndarray, p: FitParams) -> tuple[float, float]:
     """Shared (c1, c2) that make the lateral histogram of the straightened cells
     y - c1 x - c2 x^2 most peaked (coarse to fine grid search)."""
@@ -371,17 +408,21 @@ def _search_shape(cx: np.ndarray, cy: np.ndarray, cw: np.ndarray, p: FitParams) 
     span1, span2 = p.max_heading, p.max_curvature
     n1, n2 = 9, 7
     xx = cx * cx
+    # bins in units of p.bin: each shape's histogram gets a bin of its own below and above
+    # the road (what the shift moves off it), dropped after counting
+    u, ux, uxx = (cy + p.y_half) / p.bin, cx / p.bin, xx / p.bin
+    n_shapes = n1 * n2
+    weights = np.tile(cw, n_shapes)
+    base = (np.arange(n_shapes) * (nb + 2) + 1)[:, None]
     for _ in range(3):
         c1s = best[0] + np.linspace(-span1, span1, n1)
         c2s = best[1] + np.linspace(-span2, span2, n2)
         C1, C2 = np.meshgrid(c1s, c2s, indexing="ij")
         C1, C2 = C1.ravel(), C2.ravel()
-        ys = cy[None, :] - C1[:, None] * cx[None, :] - C2[:, None] * xx[None, :]
-        b = np.floor((ys + p.y_half) / p.bin).astype(np.int64)
-        good = (b >= 0) & (b < nb)
-        flat = (np.arange(len(C1))[:, None] * nb + b)[good]
-        hist = np.bincount(flat, weights=np.broadcast_to(cw, b.shape)[good],
-                           minlength=len(C1) * nb).reshape(len(C1), nb)
+        b = np.floor(u[None, :] - C1[:, None] * ux[None, :] - C2[:, None] * uxx[None, :])
+        np.clip(b, -1, nb, out=b)
+        hist = np.bincount((b.astype(np.int64) + base).ravel(), weights=weights,
+                           minlength=n_shapes * (nb + 2)).reshape(n_shapes, nb + 2)[:, 1:-1]
         hist = hist[:, :-2] + 2 * hist[:, 1:-1] + hist[:, 2:]  # [1 2 1] smoothing
         # a mild prior for straight roads: clutter alone must not bend the lanes
         prior = np.exp(-0.5 * ((C1 / p.heading_sigma) ** 2 + (C2 / p.curvature_sigma) ** 2))
@@ -445,18 +486,19 @@ def lane_candidates(x: np.ndarray, y: np.ndarray, p: FitParams, footprint: Footp
         lo, hi = np.searchsorted(ys_sorted, [c0 - p.band, c0 + p.band])
         sel = order[lo:hi]
         sel = sel[~used[sel]]
-        if len(sel) < 5 or len(np.unique((x[sel] / p.cell).astype(np.int64))) * p.cell < p.min_length:
+        if len(sel) < 5 or _n_cells(x[sel], p.cell) * p.cell < p.min_length:
             continue  # too short to be a lane line: skip the fit
         prior = np.array([c0, c1, c2]) * sc
         xx, yy = x[sel], y[sel]
         xs = xx / 10.0
-        A = np.column_stack((np.ones_like(xs), xs, xs * xs))
+        A = np.vstack((np.ones_like(xs), xs, xs * xs))  # (3, n)
+        powers = np.vstack((A, A[2] * xs, A[2] * A[2]))  # x^0..x^4: the normal equations' moments
         fw = fw_all[sel] / fw_all[sel].sum()
         c = prior.copy()
         keep = np.ones(len(sel), bool)
         band = p.band
         for it in range(3):
-            r = yy - A @ c
+            r = yy - c @ A
             if it:
                 rms = np.sqrt(np.dot(fw * keep, r * r) / max(np.dot(fw, keep), 1e-12))
                 band = max(0.12, min(p.band, 3.0 * rms))
@@ -464,12 +506,13 @@ def lane_candidates(x: np.ndarray, y: np.ndarray, p: FitParams, footprint: Footp
             if keep.sum() < 5:
                 break
             w = fw * keep * np.minimum(1.0, 0.06 / np.maximum(np.abs(r), 1e-6))  # Huber weights
-            Aw = A * w[:, None]
-            try:
-                c = np.linalg.solve(Aw.T @ A + np.diag(lam), Aw.T @ yy + lam * prior)
-            except np.linalg.LinAlgError:
+            m = powers @ w
+            normal = np.array([[m[0], m[1], m[2]], [m[1], m[2], m[3]], [m[2], m[3], m[4]]]) + np.diag(lam)
+            solved = _solve3(normal, A @ (w * yy) + lam * prior)
+            if solved is None:
                 break
-        r = yy - A @ c
+            c = solved
+        r = yy - c @ A
         rms = np.sqrt(np.dot(fw * keep, r * r) / max(np.dot(fw, keep), 1e-12))
         keep = np.abs(r) < max(0.12, min(p.band, 3.0 * rms))
         idx = sel[keep]
@@ -493,8 +536,8 @@ def lane_candidates(x: np.ndarray, y: np.ndarray, p: FitParams, footprint: Footp
         used[idx] = True
         px = xx[keep]
         x_vis = p.x_min if footprint is None else max(p.x_min, footprint.x_start(coeffs, p.x_min, p.x_max))
-        length = float(len(np.unique(np.floor(px / p.cell)))) * p.cell
-        near_len = float(len(np.unique(np.floor(px[px <= p.x_search] / p.cell)))) * p.cell
+        length = float(_n_cells(px, p.cell)) * p.cell
+        near_len = float(_n_cells(px[px <= p.x_search], p.cell)) * p.cell
         support = float(min(1.0, near_len / max(p.cell, p.x_search - x_vis)))
         resid = float(np.sqrt(np.dot(fw[keep], r[keep] ** 2) / max(fw[keep].sum(), 1e-12)))
         fits.append(LaneFit(coeffs=coeffs, x_start=float(px.min()), x_end=float(px.max()), support=support,
@@ -616,7 +659,7 @@ def _second_line(resid: np.ndarray, x: np.ndarray, x_main: np.ndarray, p: FitPar
     the two merge in the mask) each covers at least 70 % of the x-cells either covers (a
     seam or a shadow edge beside a dashed line is not a second line). Returns the
     shift from the fit to the midpoint of the two lines, or None."""
-    if len(resid) < 30 or len(np.unique(np.floor(x_main / p.cell))) * p.cell < 3 * p.min_length:
+    if len(resid) < 30 or _n_cells(x_main, p.cell) * p.cell < 3 * p.min_length:
         return None
     bin_ = 0.04
     lo = -0.8
