@@ -14,10 +14,13 @@
    ``kind``, ``value``, ``unit`` and ``text``. What found a proposal bounds what it can
    be: paint holds no US white plate, a white plate with writing nothing else (the
    excluded classes' probability goes to the background); on a detector's stop sign the
-   detector's score is a second witness of "stop" (noisy-OR). The number on a speed
-   limit is read as text (:mod:`twin.stages.sign_values`, PP-OCRv4's recogniser decoded
-   against the values signs show): where it reads one, its reading takes the place of
-   the classifier's among the values, in proportion to how surely it reads one. In a video most proposals
+   detector's score is a second witness of "stop" (noisy-OR). What signs say is read as
+   text (:mod:`twin.stages.sign_ocr`, PP-OCRv4's recogniser decoded against the texts
+   signs show): STOP on every proposal that may be a stop sign, before the signs are
+   called; the number on each sign kept that may be a speed limit, whose reading takes
+   the place of the classifier's among the values, in proportion to how surely it reads
+   one. Either reading is evidence on the kind too (:func:`text_evidence`): STOP read
+   makes a stop sign likelier, no number read a speed limit less likely. In a video most proposals
    are where they were a frame ago (façades, parked cars, the signs themselves): one that
    overlaps a proposal of the last frame by ``reuse_iou`` takes over its probabilities,
    for at most ``refresh`` frames before it is read again, so the classifier runs on what
@@ -53,8 +56,8 @@ from twin.synth.sign_art import sign_text
 
 from .detectors.nanodet import nms_per_class, open_checked
 from .sign_proposals import DETECTOR, PAINT, PLATE, crops, propose, refine
-from .sign_values import DEFAULT_MODEL as OCR_MODEL
-from .sign_values import ValueReader
+from .sign_ocr import DEFAULT_MODEL as OCR_MODEL
+from .sign_ocr import TextReader
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "assets" / "models" / "signs-cnn.onnx"
 
@@ -77,9 +80,10 @@ class SignsConfig(StageConfig):
     reuse_iou: float = option(0.7, 0, 1)  # a proposal this close to one of the last frame takes its class ...
     refresh: int = option(3, 0)  # ... for at most this many frames in a row (0: classify every proposal each frame)
     threads: int = option(2, 1)  # classifier threads
-    read_values: bool = True  # read speed-limit numbers with the text recogniser (else the classifier's value)
+    read_values: bool = True  # read speed-limit numbers and STOP with the text recogniser (else the classifier alone)
     read_px: int = option(20, 4)  # ... on signs at least this tall, px
     read_share: float = option(0.2, 0, 1)  # ... that are a speed limit with this share of their sign probability
+    read_stop: float = option(0.05, 0, 1)  # STOP is read on proposals at least this likely a stop sign
     ocr_model: str = ""  # its ONNX file (default: the bundled assets/models/ppocr-rec.onnx)
 
 
@@ -155,27 +159,43 @@ class SignClassifier:
         return self.session.run(None, {"crops": np.ascontiguousarray(batch, np.float32)})[0]
 
 
-#: share of speed limits whose number is not read (GTSRB crops: 3 of 24 read under 0.25,
-#: two of them blurred by motion); a number read where a kind shows none weighs the same
-NUMBER_MISSED = 0.1
+#: P(not read | shown), P(read | not shown) of a speed limit's number (GTSRB crops: 3 of
+#: 24 speed limits read under 0.25, two of them blurred by motion; no number read on the 18
+#: other signs, but house numbers and plates stand beside roads) and of STOP (GTSDB: 1 of
+#: 14 stop proposals read under 0.4, none of 25 other red proposals over 0.01)
+NUMBER_READ = (0.1, 0.1)
+STOP_READ = (0.15, 0.02)
+NUMBER, WORD = 1, 2  # what of a look has been read (Looks.read bits)
+
+
+def text_evidence(probs: np.ndarray, seen: np.ndarray, shows: np.ndarray, rates: tuple[float, float]) -> np.ndarray:
+    """``probs (N, K)`` given a reading: each class's probability scaled by how likely
+    reading ``seen (N,)`` (0..1, how surely the text was read) is under it, the rows'
+    sums kept. ``shows (K,)`` is 1 for a class that shows the text, 0 for one that does
+    not (and the background), between where either may be; ``rates`` are P(not read |
+    shown) and P(read | not shown)."""
+    missed, false = rates
+    s = np.asarray(seen, np.float64).reshape(-1, 1)
+    on, off = missed + (1 - missed) * s, (1 - s) + false * s
+    scaled = probs * (shows[None, :] * on + (1 - shows[None, :]) * off)
+    total = probs.sum(axis=1, keepdims=True)
+    return scaled * total / np.maximum(scaled.sum(axis=1, keepdims=True), 1e-12)
 
 
 def with_values(probs: np.ndarray, limits: list, rows: np.ndarray, read, shows: np.ndarray) -> np.ndarray:
     """``probs (N, K)`` with the number on the signs of ``rows (N,)`` read as text.
 
     ``limits`` are :attr:`SignClassifier.limits`; ``read(rows, values, unit)`` gives
-    ``(len(rows), V)`` reading probabilities (:meth:`ValueReader.read`, a row sums to at
+    ``(len(rows), V)`` reading probabilities (:meth:`TextReader.read`, a row sums to at
     most 1: how surely the crop shows one of the values). Each row is read in the unit
     it most likely shows. Within that unit the classifier's distribution over the values
     is mixed with the reading, which weighs as much as it sums to (a sure reading replaces
     the classifier's value, an unreadable crop leaves it). Across kinds the reading is
-    evidence too: ``shows (K,)`` is 1 for a class that shows a number, 0 for one that shows
-    none (and the background), 0.5 where either may be; a class's probability is scaled
-    by how likely the reading is under it (:data:`NUMBER_MISSED`), the row's sum kept."""
+    evidence too (:func:`text_evidence`, ``shows`` 1 for a class that shows a number, 0.5
+    where it may, :data:`NUMBER_READ`)."""
     out = probs.astype(np.float64)
     masses = np.stack([probs[:, idx].sum(axis=1) for _, idx, _ in limits])
     unit_of = masses.argmax(axis=0)
-    e = NUMBER_MISSED
     for k, (unit, idx, values) in enumerate(limits):
         r = np.flatnonzero(rows & (unit_of == k))
         if not len(r):
@@ -185,10 +205,7 @@ def with_values(probs: np.ndarray, limits: list, rows: np.ndarray, read, shows: 
         mass = masses[k, r][:, None]
         within = out[np.ix_(r, idx)] / np.maximum(mass, 1e-12)
         out[np.ix_(r, idx)] = mass * ((1.0 - seen) * within + q)
-        like = shows[None, :] * (e + (1 - e) * seen) + (1 - shows[None, :]) * (1 - (1 - e) * seen)
-        total = out[r].sum(axis=1, keepdims=True)
-        scaled = out[r] * like
-        out[r] = scaled * total / np.maximum(scaled.sum(axis=1, keepdims=True), 1e-12)
+        out[r] = text_evidence(out[r], seen[:, 0], shows, NUMBER_READ)
     return out.astype(probs.dtype)
 
 
@@ -205,7 +222,7 @@ class Looks:
     boxes: np.ndarray  # (M, 4) xyxy px
     probs: np.ndarray  # (M, K) class probabilities
     age: np.ndarray  # (M,) frames since each was last classified
-    read: np.ndarray  # (M,) whether its number has been read (a speed limit's value) since
+    read: np.ndarray  # (M,) int8: what of it has been read as text since (NUMBER, WORD bits)
 
 
 @dataclass
@@ -289,7 +306,7 @@ class Signs(Stage):
         self.reader = None
         if c.read_values:
             try:
-                self.reader = ValueReader(c.ocr_model or OCR_MODEL)
+                self.reader = TextReader(c.ocr_model or OCR_MODEL)
             except (FileNotFoundError, ValueError) as e:
                 raise InputError(f"signs: {e}") from None
         self.tracker = SignTracker(c.match_iou, c.max_age)
@@ -319,7 +336,7 @@ class Signs(Stage):
         cand, family, coco = cand[ok], family[ok], coco[ok]
         probs = np.zeros((len(cand), len(self.net.classes)), np.float32)
         age = np.zeros(len(cand), np.int64)
-        read = np.zeros(len(cand), bool)
+        read = np.zeros(len(cand), np.int8)
         fresh = np.ones(len(cand), bool)
         if known is not None and len(known.boxes) and len(cand):
             iou = box_iou(cand, known.boxes)
@@ -328,20 +345,28 @@ class Signs(Stage):
             probs[reuse], age[reuse], read[reuse] = known.probs[j[reuse]], known.age[j[reuse]] + 1, known.read[j[reuse]]
             fresh = ~reuse
         probs[fresh] = self.classify(image, cand[fresh], family[fresh])
+        # STOP is read on every red proposal that may be a stop sign, before the signs are
+        # called: the classifier is unsure of real stop signs cropped tightly
+        word = np.flatnonzero((read & WORD) == 0)
+        probs[word] = self.read_words(image, cand[word], probs[word])
+        read[word] |= WORD
         fused = self.net.with_detector(probs, coco)
         _, score, sign = self.net.decide(fused)
         ok = np.flatnonzero(sign & (score >= c.min_score))
         ok = ok[one_per_sign(cand[ok], score[ok], c.overlap)]
-        # numbers are read on the signs kept, once per look: reading changes no kind, so
-        # which proposals are signs does not depend on it
-        new = ok[~read[ok]]
+        # numbers are read on the signs kept, once per look (a sign whose number is not read
+        # may then be no speed limit after all, or none at all)
+        new = ok[(read[ok] & NUMBER) == 0]
         probs[new] = self.read_values(image, cand[new], probs[new])
         fused[new] = self.net.with_detector(probs[new], coco[new])
-        read[new] = True
+        read[new] |= NUMBER
+        _, score_new, sign_new = self.net.decide(fused[new])
+        still = np.ones(len(ok), bool)
+        still[np.isin(ok, new)] = sign_new & (score_new >= c.min_score)  # new keeps ok's order
+        ok = ok[still]
         looks = Looks(cand.copy(), probs.copy(), age, read)  # the classifier's own reading, before the detector's
         boxes = np.array([refine(image, b, c.chroma, c.share) for b in cand[ok]]).reshape(-1, 4)
         return boxes, fused[ok], cand, looks
-        return boxes, probs[keep], cand, looks
 
     def classify(self, image: np.ndarray, boxes: np.ndarray, family: np.ndarray | None = None) -> np.ndarray:
         """The classifier's class probabilities ``(N, K)`` of the signs in ``boxes``
@@ -364,9 +389,26 @@ class Signs(Stage):
         reader = self.reader
 
         def read(r, values, unit):
-            return reader.read(image, boxes[r], values, plate=unit == "mph")
+            return reader.read(image, boxes[r], tuple(str(v) for v in values), "plate" if unit == "mph" else "ring")
 
         return with_values(probs, net.limits, rows, read, net.shows_number)
+
+    def read_words(self, image: np.ndarray, boxes: np.ndarray, probs: np.ndarray) -> np.ndarray:
+        """``probs (N, K)`` of ``boxes`` with STOP read as text (:func:`text_evidence`,
+        :data:`STOP_READ`) where a box at least ``read_px`` tall may be a stop sign
+        (``read_stop`` of its probability); unchanged without :attr:`reader`."""
+        if self.reader is None or not len(probs):
+            return probs
+        stop = self.net.classes.index("stop")
+        rows = np.flatnonzero((probs[:, stop] >= self.config.read_stop)
+                              & (boxes[:, 3] - boxes[:, 1] >= self.config.read_px))
+        if not len(rows):
+            return probs
+        out = probs.copy()
+        seen = self.reader.read(image, boxes[rows], ("STOP",), "octagon")[:, 0]
+        shows = (np.arange(len(self.net.classes)) == stop).astype(np.float64)
+        out[rows] = text_evidence(probs[rows].astype(np.float64), seen, shows, STOP_READ)
+        return out
 
     def process(self, ctx: Context) -> dict:
         c = self.config

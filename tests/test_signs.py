@@ -250,13 +250,14 @@ def test_eval_gtsdb_on_real_frames():
     rc, out, err = _eval(str(data_path("gtsdb")))
     assert rc == 0, err
     m = json.loads(out.strip().splitlines()[-1])
-    # measured 2026-12-22: recall 0.41, precision 0.84, stop 0.53, speed limits 0.65 (value 0.91; 0.73 unread)
-    assert m["frames"] >= 38 and m["stop_recall"] >= 0.45 and m["precision"] >= 0.7 and m["speed_limit_recall"] >= 0.5
+    # measured 2026-12-22: recall 0.44, precision 0.88, stop 0.80, speed limits 0.59 with every value right
+    # (unread: 0.39, 0.81, 0.53, 0.65 and 0.73)
+    assert m["frames"] >= 38 and m["stop_recall"] >= 0.7 and m["precision"] >= 0.8 and m["speed_limit_recall"] >= 0.5
     assert m["speed_limit_value_accuracy"] >= 0.85
 
 
 def test_ctc_likelihood_sums_the_alignments():
-    from twin.stages.sign_values import ctc_log_likelihood
+    from twin.stages.sign_ocr import ctc_log_likelihood
 
     p = np.array([[0.5, 0.3, 0.2], [0.4, 0.4, 0.2]])  # two columns over blank, "a", "b"
     lp = np.log(p)
@@ -292,18 +293,39 @@ def test_a_sure_reading_replaces_the_value_and_none_leaves_it():
     np.testing.assert_allclose(out[2], p[2])  # not read
 
 
+def test_text_evidence_weighs_the_classes_that_show_the_text():
+    from twin.stages.signs import text_evidence
+
+    p = np.array([[0.2, 0.3, 0.5], [0.2, 0.3, 0.5]])
+    shows = np.array([1.0, 0.0, 0.0])
+    out = text_evidence(p, np.array([1.0, 0.0]), shows, (0.1, 0.02))
+    np.testing.assert_allclose(out.sum(axis=1), 1.0)
+    assert out[0, 0] == pytest.approx(0.2 / (0.2 + 0.02 * 0.8))  # read: it shows the text
+    assert out[1, 0] == pytest.approx(0.02 / (0.02 + 0.8))  # not read: likely not
+
+
+def test_stop_is_read_on_a_stop_sign_and_on_no_other():
+    from twin.stages.sign_ocr import TextReader
+
+    box = np.array([[300, 80, 356, 136]], float)
+    reader = TextReader()
+    stop = reader.read(scene_with("stop", 56, (300, 80), seed=2), box, ("STOP",), "octagon")[0, 0]
+    other = reader.read(scene_with("no_entry", 56, (300, 80), seed=2), box, ("STOP",), "octagon")[0, 0]
+    assert stop > 0.5 and other < 0.05
+
+
 @pytest.mark.parametrize("name,value,plate", [("limit_80", 80, False), ("limit_120", 120, False),
                                               ("us_limit_45", 45, True)])
 def test_the_number_of_a_drawn_sign_is_read(name, value, plate):
-    from twin.stages.sign_values import ValueReader
+    from twin.stages.sign_ocr import TextReader
 
     net = Signs().net
     values = next(v for u, _, v in net.limits if u == ("mph" if plate else "km/h"))
     img = scene_with(name, 56, (300, 80), seed=2)
     box = np.array([[300, 80, 356, 136]], float)
-    q = ValueReader().read(img, box, values, plate=plate)[0]
+    q = TextReader().read(img, box, tuple(map(str, values)), "plate" if plate else "ring")[0]
     assert values[int(q.argmax())] == value and q.max() > 0.5
-    q = ValueReader().read(scene_with("stop", 56, (300, 80), seed=2), box, values)[0]
+    q = TextReader().read(scene_with("stop", 56, (300, 80), seed=2), box, tuple(map(str, values)))[0]
     assert q.sum() < 0.1  # a sign without a number
 
 
@@ -311,10 +333,16 @@ def test_a_number_is_read_once_per_look(monkeypatch):
     stage = Signs()
     calls = []
     real = stage.reader.read
-    monkeypatch.setattr(stage.reader, "read", lambda *a, **k: calls.append(1) or real(*a, **k))
+
+    def counted(img, boxes, texts, where="ring"):
+        if where == "ring":
+            calls.append(len(boxes))
+        return real(img, boxes, texts, where)
+
+    monkeypatch.setattr(stage.reader, "read", counted)
     img = scene_with("limit_60", 48, (400, 60), seed=3)
     *_, looks = stage.find(img)
-    assert len(calls) == 1 and looks.read.sum() == 1
+    assert calls == [1] and ((looks.read & 1) > 0).sum() == 1
     for _ in range(3):  # the look is taken over: its reading too
         boxes, probs, _, looks = stage.find(img, known=looks)
     assert len(calls) == 1

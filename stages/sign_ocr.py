@@ -1,20 +1,21 @@
-"""Reading the number on a speed-limit sign with a text recogniser.
+"""Reading the text on a sign with a text recogniser: a speed limit's number, STOP.
 
 The sign classifier (trained on signs drawn in code) tells a speed limit from other signs
-well but confuses its values (70 / 80 / 100 / 120 look alike at 32x32 px). The number
-is text, so it is read as text: PP-OCRv4's recognition network (``assets/models/
-ppocr-rec.onnx``, from the ``rapidocr-onnxruntime`` wheel, see ``export_ocr.py``) runs
-on the band of the sign that holds the digits, and its per-column character
-probabilities are decoded against the values a sign can show (CTC forward algorithm
-over each value's digit string), not freely: a blurred "80" that reads "8O" or "电0"
-still scores as 80, and a crop with no number scores low for every value.
+well but confuses its values (70 / 80 / 100 / 120 look alike at 32x32 px), and is unsure
+of real stop signs cropped tightly. What a sign says is text, so it is read as text:
+PP-OCRv4's recognition network (``assets/models/ppocr-rec.onnx``, from the
+``rapidocr-onnxruntime`` wheel, see ``export_ocr.py``) runs on the band of the sign that
+holds the text, and its per-column character probabilities are decoded against the texts
+the sign can show (CTC forward algorithm over each text's characters), not freely: a
+blurred "80" that reads "8O" or "电0" still scores as 80, and a crop without the text
+scores low for every text.
 
-Conventions: boxes are ``(N, 4)`` x1 y1 x2 y2 in pixels of the BGR image; the band of a
-round sign (km/h ring) is its centre, ``RING_BAND`` of its height and width each side;
-that of a US plate ("SPEED LIMIT" over the number) its lower part, ``PLATE_BAND``.
-The network takes ``(1, 3, 48, W)`` float32 BGR ``(pixel / 255 - 0.5) / 0.5`` and gives
-``(1, T, C)`` probabilities over ``C`` characters, class 0 the CTC blank (the character
-list is in the model's metadata, ``character``, one a line).
+Conventions: boxes are ``(N, 4)`` x1 y1 x2 y2 in pixels of the BGR image. Bands
+(:data:`BANDS`, shares of the box): a round sign's number (km/h ring) is at its centre, a
+US plate's ("SPEED LIMIT" over the number) in its lower part, a stop sign's word across
+its middle. The network takes ``(1, 3, 48, W)`` float32 BGR ``(pixel / 255 - 0.5) / 0.5``
+and gives ``(1, T, C)`` probabilities over ``C`` characters, class 0 the CTC blank (the
+character list is in the model's metadata, ``character``, one a line).
 """
 
 from __future__ import annotations
@@ -28,8 +29,14 @@ from .detectors.nanodet import open_checked
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "assets" / "models" / "ppocr-rec.onnx"
 HEIGHT = 48  # the network's input rows
-RING_BAND = ((0.30, 0.36, 0.42), 0.30)  # half widths tried, half height of a ring's digits, share of the box
-PLATE_BAND = ((0.36, 0.42, 0.48), 0.45, 0.94)  # half widths tried; top and bottom rows of the number, share of the plate's height
+#: where a sign's text is: (half widths tried, top, bottom), shares of the box from its
+#: centre column and top row; the reading is the mean over the widths (two digits or
+#: three, a box a little off the sign)
+BANDS = {
+    "ring": ((0.30, 0.36, 0.42), 0.20, 0.80),  # a km/h ring's number
+    "plate": ((0.36, 0.42, 0.48), 0.45, 0.94),  # a US plate's number, under SPEED LIMIT
+    "octagon": ((0.48,), 0.20, 0.80),  # STOP
+}
 
 
 def ctc_log_likelihood(log_probs: np.ndarray, labels: list[list[int]]) -> np.ndarray:
@@ -59,20 +66,15 @@ def ctc_log_likelihood(log_probs: np.ndarray, labels: list[list[int]]) -> np.nda
     return np.logaddexp(alpha[rows, last], alpha[rows, last - 1])
 
 
-def digit_bands(bgr: np.ndarray, box: np.ndarray, plate: bool) -> list[np.ndarray]:
-    """The parts of the sign in ``box`` that may hold its number: one per half width
-    tried (two digits or three, a box a little off the sign); empty where none has pixels."""
+def text_bands(bgr: np.ndarray, box: np.ndarray, where: str) -> list[np.ndarray]:
+    """The parts of the sign in ``box`` that may hold its text (:data:`BANDS`), one per
+    width tried; empty where none has pixels."""
     x1, y1, x2, y2 = np.asarray(box, np.float64)
     w, h = x2 - x1, y2 - y1
-    cx, cy = (x1 + x2) / 2, (y1 + y2) / 2
-    if plate:
-        widths, top, bottom = PLATE_BAND
-        rows = (y1 + top * h, y1 + bottom * h)
-    else:
-        widths, hh = RING_BAND
-        rows = (cy - hh * h, cy + hh * h)
+    widths, top, bottom = BANDS[where]
     H, W = bgr.shape[:2]
-    c, d = int(max(0, np.floor(rows[0]))), int(min(H, np.ceil(rows[1])))
+    cx = (x1 + x2) / 2
+    c, d = int(max(0, np.floor(y1 + top * h))), int(min(H, np.ceil(y1 + bottom * h)))
     out = []
     for hw in widths:
         a, b = int(max(0, np.floor(cx - hw * w))), int(min(W, np.ceil(cx + hw * w)))
@@ -81,15 +83,15 @@ def digit_bands(bgr: np.ndarray, box: np.ndarray, plate: bool) -> list[np.ndarra
     return out
 
 
-class ValueReader:
-    """Speed-limit values read off sign crops by the PP-OCRv4 recogniser (module docstring)."""
+class TextReader:
+    """Texts read off sign crops by the PP-OCRv4 recogniser (module docstring)."""
 
     def __init__(self, path: str | Path = DEFAULT_MODEL, threads: int = 1) -> None:
         self.session, _ = open_checked(path, threads)
         chars = self.session.get_modelmeta().custom_metadata_map.get("character", "").splitlines()
         if not all(str(d) in chars for d in range(10)):
             raise ValueError(f"{Path(path).name}: its character list (metadata 'character') lacks the digits")
-        self.digit = [chars.index(str(d)) + 1 for d in range(10)]  # class 0 is the blank
+        self.index = {ch: i + 1 for i, ch in enumerate(chars)}  # class 0 is the blank
         self.input = self.session.get_inputs()[0].name
 
     def _log_probs(self, bands: list[np.ndarray]) -> np.ndarray:
@@ -105,16 +107,22 @@ class ValueReader:
         probs = self.session.run(None, {self.input: batch})[0]
         return np.log(np.maximum(probs, 1e-12))
 
-    def read(self, bgr: np.ndarray, boxes: np.ndarray, values: tuple[int, ...], plate: bool = False) -> np.ndarray:
-        """``(N, V)``: the probability that the number in each box reads as each of
-        ``values`` (the mean over the bands tried); a row sums to at most 1, and the less,
-        the less the box shows one of them (a blurred or unreadable number, or none)."""
+    def read(self, bgr: np.ndarray, boxes: np.ndarray, texts: tuple[str, ...], where: str = "ring") -> np.ndarray:
+        """``(N, len(texts))``: the probability that the text in each box (in its band
+        ``where``, :data:`BANDS`) reads as each of ``texts``; a row sums to at most 1, and
+        the less, the less the box shows one of them (blurred, unreadable, or none). The
+        bands of all boxes run as one batch (they are about as wide: one band's shape)."""
         boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
-        out = np.zeros((len(boxes), len(values)))
-        labels = [[self.digit[int(c)] for c in str(v)] for v in values]
+        out = np.zeros((len(boxes), len(texts)))
+        bands, owner = [], []
         for i, box in enumerate(boxes):
-            bands = digit_bands(bgr, box, plate)
-            if bands:
-                lp = self._log_probs(bands)
-                out[i] = np.mean([np.exp(ctc_log_likelihood(x, labels)) for x in lp], axis=0)
-        return out
+            b = text_bands(bgr, box, where)
+            bands += b
+            owner += [i] * len(b)
+        if not bands:
+            return out
+        labels = [[self.index[c] for c in t] for t in texts]
+        p = np.stack([np.exp(ctc_log_likelihood(x, labels)) for x in self._log_probs(bands)])
+        owner = np.asarray(owner)
+        np.add.at(out, owner, p)
+        return out / np.maximum(np.bincount(owner, minlength=len(boxes)), 1)[:, None]
