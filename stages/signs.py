@@ -50,7 +50,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from twin.errors import InputError
-from twin.objects import box_dict, box_iou
+from twin.objects import box_area, box_dict, box_intersection, box_iou
 from twin.stage import Context, Stage, StageConfig, option
 from twin.synth.sign_art import sign_text
 
@@ -405,7 +405,18 @@ class Signs(Stage):
         if not len(rows):
             return probs
         out = probs.copy()
-        seen = self.reader.read(image, boxes[rows], ("STOP",), "octagon")[:, 0]
+        # nested and overlapping proposals of one object share the reading of its likeliest
+        b = boxes[rows]
+        area = box_area(b)
+        same = box_intersection(b, b) >= 0.7 * np.minimum(area[:, None], area[None, :])
+        leader = np.arange(len(rows))
+        for i in np.argsort(-probs[rows, stop], kind="stable"):
+            if leader[i] == i:
+                leader[same[i] & (leader == np.arange(len(rows)))] = i
+        read = np.unique(leader)
+        seen = np.zeros(len(rows))
+        seen[read] = self.reader.read(image, boxes[rows[read]], ("STOP",), "octagon")[:, 0]
+        seen = seen[leader]
         shows = (np.arange(len(self.net.classes)) == stop).astype(np.float64)
         out[rows] = text_evidence(probs[rows].astype(np.float64), seen, shows, STOP_READ)
         return out
