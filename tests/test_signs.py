@@ -359,3 +359,22 @@ def test_the_signs_stage_refuses_a_missing_text_model(tmp_path):
     with pytest.raises(InputError, match="signs: model not found"):
         Signs(SignsConfig(ocr_model=str(tmp_path / "none.onnx")))
     assert Signs(SignsConfig(read_values=False)).reader is None
+
+
+def test_the_text_model_is_the_wheels_and_checked(tmp_path):
+    import hashlib
+    import importlib.util as iu
+
+    from twin.stages.sign_ocr import DEFAULT_MODEL, TextReader
+
+    spec = iu.spec_from_file_location("export_ocr", DEFAULT_MODEL.parent / "export_ocr.py")
+    export = iu.module_from_spec(spec)
+    spec.loader.exec_module(export)
+    prov = json.loads(DEFAULT_MODEL.with_suffix(".json").read_text())
+    assert prov["onnx_sha256"] == export.PINNED_SHA256 == hashlib.sha256(DEFAULT_MODEL.read_bytes()).hexdigest()
+    assert prov["license"]["package"] == "Apache-2.0" and prov["source"]["package"] == "rapidocr-onnxruntime"
+    bad = tmp_path / DEFAULT_MODEL.name
+    bad.write_bytes(DEFAULT_MODEL.read_bytes()[:1000])
+    bad.with_suffix(".json").write_text(DEFAULT_MODEL.with_suffix(".json").read_text())
+    with pytest.raises(ValueError, match="sha256 mismatch"):
+        TextReader(bad)
