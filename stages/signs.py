@@ -16,11 +16,12 @@
    excluded classes' probability goes to the background); on a detector's stop sign the
    detector's score is a second witness of "stop" (noisy-OR). What signs say is read as
    text (:mod:`twin.stages.sign_ocr`, PP-OCRv4's recogniser decoded against the texts
-   signs show): STOP on every proposal that may be a stop sign, before the signs are
-   called; the number on each sign kept that may be a speed limit, whose reading takes
-   the place of the classifier's among the values, in proportion to how surely it reads
-   one. Either reading is evidence on the kind too (:func:`text_evidence`): STOP read
-   makes a stop sign likelier, no number read a speed limit less likely. In a video most proposals
+   signs show), once per look and before the signs are called: STOP on every proposal
+   that may be a stop sign (nested proposals of one object once), the number on every
+   one that may be a speed limit, whose reading takes the place of the classifier's among
+   the values in proportion to how surely it reads one. Either reading is evidence on
+   the kind too (:func:`text_evidence`): STOP read makes a stop sign likelier, no number
+   read a speed limit less likely. In a video most proposals
    are where they were a frame ago (façades, parked cars, the signs themselves): one that
    overlaps a proposal of the last frame by ``reuse_iou`` takes over its probabilities,
    for at most ``refresh`` frames before it is read again, so the classifier runs on what
@@ -81,10 +82,11 @@ class SignsConfig(StageConfig):
     refresh: int = option(3, 0)  # ... for at most this many frames in a row (0: classify every proposal each frame)
     threads: int = option(2, 1)  # classifier threads
     read_values: bool = True  # read speed-limit numbers and STOP with the text recogniser (else the classifier alone)
-    read_px: int = option(20, 4)  # ... on signs at least this tall, px
-    read_share: float = option(0.2, 0, 1)  # ... that are a speed limit with this share of their sign probability
-    read_stop: float = option(0.05, 0, 1)  # STOP is read on proposals at least this likely a stop sign
     ocr_model: str = ""  # its ONNX file (default: the bundled assets/models/ppocr-rec.onnx)
+    read_px: int = option(20, 4)  # text is read on proposals at least this tall, px ...
+    read_stop: float = option(0.05, 0, 1)  # ... STOP on those at least this likely a stop sign
+    read_limit: float = option(0.3, 0, 1)  # ... a number on those at least this likely a speed limit
+    read_share: float = option(0.2, 0, 1)  # ... and a speed limit with this share of their sign probability
 
 
 class SignClassifier:
@@ -207,6 +209,19 @@ def with_values(probs: np.ndarray, limits: list, rows: np.ndarray, read, shows: 
         out[np.ix_(r, idx)] = mass * ((1.0 - seen) * within + q)
         out[r] = text_evidence(out[r], seen[:, 0], shows, NUMBER_READ)
     return out.astype(probs.dtype)
+
+
+def same_object(boxes: np.ndarray, score: np.ndarray) -> np.ndarray:
+    """For each box the index of the box whose reading it shares: nested and overlapping
+    proposals of one object (most of the smaller inside the larger) are read once, in the
+    box with the best ``score`` among them."""
+    area = box_area(boxes)
+    same = box_intersection(boxes, boxes) >= 0.7 * np.minimum(area[:, None], area[None, :])
+    leader = np.arange(len(boxes))
+    for i in np.argsort(-np.asarray(score), kind="stable"):
+        if leader[i] == i:
+            leader[same[i] & (leader == np.arange(len(boxes)))] = i
+    return leader
 
 
 def one_per_sign(boxes: np.ndarray, score: np.ndarray, overlap: float) -> np.ndarray:
@@ -345,25 +360,15 @@ class Signs(Stage):
             probs[reuse], age[reuse], read[reuse] = known.probs[j[reuse]], known.age[j[reuse]] + 1, known.read[j[reuse]]
             fresh = ~reuse
         probs[fresh] = self.classify(image, cand[fresh], family[fresh])
-        # STOP is read on every red proposal that may be a stop sign, before the signs are
-        # called: the classifier is unsure of real stop signs cropped tightly
-        word = np.flatnonzero((read & WORD) == 0)
-        probs[word] = self.read_words(image, cand[word], probs[word])
-        read[word] |= WORD
+        # the text is read on every proposal that may show it, once per look, before the
+        # signs are called: the classifier is unsure of real signs cropped tightly
+        unread = (read & (WORD | NUMBER)) == 0
+        probs[unread] = self.read_text(image, cand[unread], probs[unread])
+        read[unread] |= WORD | NUMBER
         fused = self.net.with_detector(probs, coco)
         _, score, sign = self.net.decide(fused)
         ok = np.flatnonzero(sign & (score >= c.min_score))
         ok = ok[one_per_sign(cand[ok], score[ok], c.overlap)]
-        # numbers are read on the signs kept, once per look (a sign whose number is not read
-        # may then be no speed limit after all, or none at all)
-        new = ok[(read[ok] & NUMBER) == 0]
-        probs[new] = self.read_values(image, cand[new], probs[new])
-        fused[new] = self.net.with_detector(probs[new], coco[new])
-        read[new] |= NUMBER
-        _, score_new, sign_new = self.net.decide(fused[new])
-        still = np.ones(len(ok), bool)
-        still[np.isin(ok, new)] = sign_new & (score_new >= c.min_score)  # new keeps ok's order
-        ok = ok[still]
         looks = Looks(cand.copy(), probs.copy(), age, read)  # the classifier's own reading, before the detector's
         boxes = np.array([refine(image, b, c.chroma, c.share) for b in cand[ok]]).reshape(-1, 4)
         return boxes, fused[ok], cand, looks
@@ -376,22 +381,27 @@ class Signs(Stage):
 
     def read_values(self, image: np.ndarray, boxes: np.ndarray, probs: np.ndarray) -> np.ndarray:
         """``probs (N, K)`` of ``boxes`` with the numbers on them read as text
-        (:func:`with_values`) where a box is a sign at least ``read_px`` tall that may be a
-        speed limit (``read_share`` of its sign probability); unchanged without
-        :attr:`reader`."""
+        (:func:`with_values`) where a box at least ``read_px`` tall may be a speed limit
+        (``read_limit`` of its probability, ``read_share`` of its probability of being a
+        sign); unchanged without :attr:`reader`."""
         if self.reader is None or not len(probs):
             return probs
         net = self.net
-        _, _, sign = net.decide(probs)
         limit = sum(probs[:, idx].sum(axis=1) for _, idx, _ in net.limits)
         share = limit / np.maximum(probs.sum(axis=1) - probs[:, net.background], 1e-9)
-        rows = sign & (share >= self.config.read_share) & (boxes[:, 3] - boxes[:, 1] >= self.config.read_px)
+        rows = (limit >= self.config.read_limit) & (share >= self.config.read_share) \
+            & (boxes[:, 3] - boxes[:, 1] >= self.config.read_px)
         reader = self.reader
 
-        def read(r, values, unit):
+        def read(r, values, unit):  # every box: the number's band of a ring's hole and of its outline differ
             return reader.read(image, boxes[r], tuple(str(v) for v in values), "plate" if unit == "mph" else "ring")
 
         return with_values(probs, net.limits, rows, read, net.shows_number)
+
+    def read_text(self, image: np.ndarray, boxes: np.ndarray, probs: np.ndarray) -> np.ndarray:
+        """``probs (N, K)`` of ``boxes`` with STOP and the numbers read (:meth:`read_words`,
+        :meth:`read_values`)."""
+        return self.read_values(image, boxes, self.read_words(image, boxes, probs))
 
     def read_words(self, image: np.ndarray, boxes: np.ndarray, probs: np.ndarray) -> np.ndarray:
         """``probs (N, K)`` of ``boxes`` with STOP read as text (:func:`text_evidence`,
@@ -405,14 +415,7 @@ class Signs(Stage):
         if not len(rows):
             return probs
         out = probs.copy()
-        # nested and overlapping proposals of one object share the reading of its likeliest
-        b = boxes[rows]
-        area = box_area(b)
-        same = box_intersection(b, b) >= 0.7 * np.minimum(area[:, None], area[None, :])
-        leader = np.arange(len(rows))
-        for i in np.argsort(-probs[rows, stop], kind="stable"):
-            if leader[i] == i:
-                leader[same[i] & (leader == np.arange(len(rows)))] = i
+        leader = same_object(boxes[rows], probs[rows, stop])
         read = np.unique(leader)
         seen = np.zeros(len(rows))
         seen[read] = self.reader.read(image, boxes[rows[read]], ("STOP",), "octagon")[:, 0]

@@ -242,17 +242,17 @@ def test_eval_gtsrb_on_real_crops():
     rc, out, err = _eval(str(data_path("gtsrb")))
     assert rc == 0, err
     m = json.loads(out.strip().splitlines()[-1])
-    # measured 2026-12-22: accuracy 0.881, kind accuracy 0.905 (0.619 / 0.857 without reading the numbers)
-    assert m["crops"] >= 42 and m["accuracy"] >= 0.8 and m["kind_accuracy"] >= 0.85
+    # measured 2026-12-22: accuracy 0.905, kind accuracy 0.929 (0.619 / 0.857 without reading the text)
+    assert m["crops"] >= 42 and m["accuracy"] >= 0.85 and m["kind_accuracy"] >= 0.85
 
 
 def test_eval_gtsdb_on_real_frames():
     rc, out, err = _eval(str(data_path("gtsdb")))
     assert rc == 0, err
     m = json.loads(out.strip().splitlines()[-1])
-    # measured 2026-12-22: recall 0.44, precision 0.88, stop 0.80, speed limits 0.59 with every value right
+    # measured 2026-12-22: recall 0.47, precision 0.88, stop 0.80, speed limits 0.71 with every value right
     # (unread: 0.39, 0.81, 0.53, 0.65 and 0.73)
-    assert m["frames"] >= 38 and m["stop_recall"] >= 0.7 and m["precision"] >= 0.8 and m["speed_limit_recall"] >= 0.5
+    assert m["frames"] >= 38 and m["stop_recall"] >= 0.7 and m["precision"] >= 0.8 and m["speed_limit_recall"] >= 0.6
     assert m["speed_limit_value_accuracy"] >= 0.85
 
 
@@ -342,7 +342,7 @@ def test_a_number_is_read_once_per_look(monkeypatch):
     monkeypatch.setattr(stage.reader, "read", counted)
     img = scene_with("limit_60", 48, (400, 60), seed=3)
     *_, looks = stage.find(img)
-    assert calls == [1] and ((looks.read & 1) > 0).sum() == 1
+    assert len(calls) == 1 and (looks.read & 1).all()  # every look marked read
     for _ in range(3):  # the look is taken over: its reading too
         boxes, probs, _, looks = stage.find(img, known=looks)
     assert len(calls) == 1

@@ -207,7 +207,7 @@ def run_gtsrb(data: Path, args: argparse.Namespace) -> dict:
         # GTSRB's classes are Germany's: no US white plate among them, as for a proposal from sign paint
         probs = stage.classify(img, roi[None], np.array([PAINT]))
         probs[:, net.background] = 0.0  # the crop is a sign: which one
-        probs = stage.read_values(img, roi[None], probs)
+        probs = stage.read_text(img, roi[None], probs / np.maximum(probs.sum(axis=1, keepdims=True), 1e-12))
         took += time.perf_counter() - t
         called = net.classes[int(net.decide(probs)[0][0])]
         d = describe(called, net.kinds)
