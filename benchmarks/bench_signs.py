@@ -42,7 +42,7 @@ def main() -> None:
     for f in files:
         img = read_image(f)
         images.append(cv2.resize(img, (1280, round(img.shape[0] * 1280 / img.shape[1])), interpolation=cv2.INTER_AREA))
-    stage = Signs(SignsConfig(read_values=not args.no_read))
+    stage = Signs(SignsConfig(ocr=not args.no_read))
     c = stage.config
     times: dict[str, list[float]] = {"propose": [], "classify": [], "stills": [], "video": []}
     counts, read = [], []

@@ -81,7 +81,7 @@ class SignsConfig(StageConfig):
     reuse_iou: float = option(0.7, 0, 1)  # a proposal this close to one of the last frame takes its class ...
     refresh: int = option(3, 0)  # ... for at most this many frames in a row (0: classify every proposal each frame)
     threads: int = option(2, 1)  # classifier threads
-    read_values: bool = True  # read speed-limit numbers and STOP with the text recogniser (else the classifier alone)
+    ocr: bool = True  # read the text on signs (speed-limit numbers, STOP) with the text recogniser (else the classifier alone)
     ocr_model: str = ""  # its ONNX file (default: the bundled assets/models/ppocr-rec.onnx)
     read_px: int = option(20, 4)  # text is read on proposals at least this tall, px ...
     read_stop: float = option(0.05, 0, 1)  # ... STOP on those at least this likely a stop sign
@@ -319,7 +319,7 @@ class Signs(Stage):
         c = self.config
         self.net = SignClassifier(c.model or DEFAULT_MODEL, c.threads)
         self.reader = None
-        if c.read_values:
+        if c.ocr:
             try:
                 self.reader = TextReader(c.ocr_model or OCR_MODEL)
             except (FileNotFoundError, ValueError) as e:

@@ -358,7 +358,7 @@ def test_the_signs_stage_refuses_a_missing_text_model(tmp_path):
 
     with pytest.raises(InputError, match="signs: model not found"):
         Signs(SignsConfig(ocr_model=str(tmp_path / "none.onnx")))
-    assert Signs(SignsConfig(read_values=False)).reader is None
+    assert Signs(SignsConfig(ocr=False)).reader is None
 
 
 def test_the_text_model_is_the_wheels_and_checked(tmp_path):
