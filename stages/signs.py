@@ -54,6 +54,7 @@ from twin.errors import InputError
 from twin.objects import box_area, box_dict, box_intersection, box_iou
 from twin.stage import Context, Stage, StageConfig, option
 from twin.synth.sign_art import sign_text
+from twin.vocab import VEHICLES
 
 from .detectors.nanodet import nms_per_class, open_checked
 from .sign_proposals import DETECTOR, PAINT, PLATE, crops, propose, refine
@@ -74,6 +75,7 @@ class SignsConfig(StageConfig):
     limit: int = option(160, 1)  # most proposals classified per frame (the largest kept)
     pad: float = option(0.15, 0, 1)  # crop margin around a proposal, share of its size per side
     below_horizon: float = option(0.25, 0, 1)  # proposals centred further under the horizon (share of height) dropped
+    on_vehicle: float = option(0.8, 0, 1)  # ... and those with this share inside a detected vehicle's box, under its top third
     coco_min: float = option(0.25, 0, 1)  # detector stop signs proposed from this score
     overlap: float = option(0.3, 0, 1)  # signs overlapping more (IoU, or containment 2x this) are one
     match_iou: float = option(0.2, 0, 1)  # a box joins the previous frame's sign it overlaps this much
@@ -308,7 +310,8 @@ class Signs(Stage):
 
     name = "signs"
     Config = SignsConfig
-    uses = ("coco_signs", "ground")
+    # vehicles' boxes: paint inside one (tail lamps, a truck's panels, a bus's adverts) is no road sign
+    uses = ("coco_signs", "ground", "objects.box", "objects.cls")
     provides = ("signs", "signs.track_id", "signs.kind", "signs.value", "signs.unit", "signs.text", "signs.score",
                 "signs.box")
     stateful = True
@@ -328,14 +331,15 @@ class Signs(Stage):
         self.looks: Looks | None = None
 
     def find(self, image: np.ndarray, extra: np.ndarray | None = None, top: float | None = None,
-             known: Looks | None = None, extra_score: np.ndarray | None = None
-             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, Looks]:
+             known: Looks | None = None, extra_score: np.ndarray | None = None,
+             vehicles: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, Looks]:
         """Sign boxes ``(N, 4)``, their class probabilities ``(N, K)``, the proposals
         ``(M, 4)`` they came from and this frame's looks, in one image (``extra``: the
         detector's stop signs, ``extra_score`` its scores; ``top``: the lowest row a
         proposal's centre may have; ``known``: the previous frame's looks, whose
         probabilities a proposal in nearly the same place takes over instead of being
-        classified again, for up to ``refresh`` frames)."""
+        classified again, for up to ``refresh`` frames; ``vehicles``: ``(V, 4)`` boxes of the
+        detected vehicles, inside which no proposal is a sign)."""
         c = self.config
         cand, family = propose(image, c.min_px, c.max_px, c.chroma, c.share,
                                None if top is None else top + c.max_px / 2, c.limit)
@@ -348,6 +352,12 @@ class Signs(Stage):
         ok = side <= c.max_px  # grown proposals (a diamond's rim) and detector boxes may exceed it
         if top is not None:
             ok &= (cand[:, 1] + cand[:, 3]) / 2 <= top
+        if vehicles is not None and len(vehicles) and len(cand):
+            # inside a vehicle's box, under its top third: its lamps, plates and panels; a sign
+            # standing in front of a truck or bus is higher up
+            low = ((cand[:, 1] + cand[:, 3]) / 2)[:, None] > (vehicles[:, 1] + (vehicles[:, 3] - vehicles[:, 1]) / 3)[None]
+            inside = box_intersection(cand, vehicles) >= c.on_vehicle * box_area(cand)[:, None]
+            ok &= ~(inside & low).any(axis=1)
         cand, family, coco = cand[ok], family[ok], coco[ok]
         probs = np.zeros((len(cand), len(self.net.classes)), np.float32)
         age = np.zeros(len(cand), np.int64)
@@ -439,7 +449,9 @@ class Signs(Stage):
         if coco is not None and len(coco):
             keep = coco.score >= c.coco_min
             extra, score = coco.xyxy[keep], coco.score[keep]
-        boxes, probs, cand, self.looks = self.find(image, extra, top, self.looks, score)
+        objects = ctx.objects
+        vehicles = objects.xyxy[objects.has("box") & objects.of_class(VEHICLES)]
+        boxes, probs, cand, self.looks = self.find(image, extra, top, self.looks, score, vehicles)
         tracks = self.tracker.update(boxes, probs)
         signs = []
         for key, (box, t) in enumerate(zip(boxes, tracks)):

@@ -378,3 +378,15 @@ def test_the_text_model_is_the_wheels_and_checked(tmp_path):
     bad.with_suffix(".json").write_text(DEFAULT_MODEL.with_suffix(".json").read_text())
     with pytest.raises(ValueError, match="sha256 mismatch"):
         TextReader(bad)
+
+
+def test_paint_low_inside_a_vehicle_is_no_sign():
+    stage = Signs()
+    img = scene_with("limit_50", 40, (400, 100), seed=3)
+    assert len(stage.find(img)[0]) == 1
+    # the sign in the lower part of a (truck's) box: its panel, not a road sign
+    truck = np.array([[360.0, 40.0, 480.0, 160.0]])
+    assert len(Signs().find(img, vehicles=truck)[0]) == 0
+    # a sign standing in front of a tall vehicle, in the top third of its box, stays
+    bus = np.array([[360.0, 90.0, 480.0, 330.0]])
+    assert len(Signs().find(img, vehicles=bus)[0]) == 1
