@@ -305,8 +305,8 @@ def describe(name: str, kinds: dict[str, dict]) -> dict:
 
 
 class Signs(Stage):
-    """Traffic signs: colour/shape proposals and detector stop signs, a CNN for kind and
-    value, a vote along each sign's track."""
+    """Traffic signs: colour/shape proposals and detector stop signs, a CNN for the kind,
+    the text read (speed-limit numbers, STOP), a vote along each sign's track."""
 
     name = "signs"
     Config = SignsConfig
