@@ -927,7 +927,8 @@ def track_lanes(tracks: list[dict], fits: list[LaneFit], next_id: int, tp: Track
         new_tracks.append(track_from(f, t["id"], c, t["hits"] + 1, 0))
     new_tracks += [track_from(f, None, np.asarray(f.coeffs), 1, 0) for fi, f in enumerate(fits) if fi not in f_used]
     for ti, t in enumerate(tracks):
-        if ti not in t_used and t["misses"] + 1 <= (max(tp.keep, tp.remember) if t["id"] is not None else tp.keep_unborn):
+        lasts = max(tp.keep, tp.remember) if t["id"] is not None else tp.keep_unborn
+        if ti not in t_used and t["misses"] + 1 <= lasts:
             new_tracks.append(dict(t, misses=t["misses"] + 1, confidence=t["confidence"] * 0.6))
     need = min(tp.min_hits, fresh + 1)
     for t in sorted(new_tracks, key=lambda t: -t["hits"]):

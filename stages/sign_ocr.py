@@ -89,8 +89,8 @@ class TextReader:
     def __init__(self, path: str | Path = DEFAULT_MODEL, threads: int = 1) -> None:
         self.session, _ = open_checked(path, threads)
         chars = self.session.get_modelmeta().custom_metadata_map.get("character", "").splitlines()
-        if not all(str(d) in chars for d in range(10)):
-            raise ValueError(f"{Path(path).name}: its character list (metadata 'character') lacks the digits")
+        if not all(c in chars for c in "0123456789STOP"):
+            raise ValueError(f"{Path(path).name}: its character list (metadata 'character') lacks the digits or STOP")
         self.index = {ch: i + 1 for i, ch in enumerate(chars)}  # class 0 is the blank
         self.input = self.session.get_inputs()[0].name
 

@@ -75,7 +75,7 @@ class SignsConfig(StageConfig):
     limit: int = option(160, 1)  # most proposals classified per frame (the largest kept)
     pad: float = option(0.15, 0, 1)  # crop margin around a proposal, share of its size per side
     below_horizon: float = option(0.25, 0, 1)  # proposals centred further under the horizon (share of height) dropped
-    on_vehicle: float = option(0.8, 0, 1)  # ... and those with this share inside a detected vehicle's box, under its top third
+    on_vehicle: float = option(0.8, 0, 1)  # ... and those this much inside a detected vehicle's box, under its top third
     coco_min: float = option(0.25, 0, 1)  # detector stop signs proposed from this score
     overlap: float = option(0.3, 0, 1)  # signs overlapping more (IoU, or containment 2x this) are one
     match_iou: float = option(0.2, 0, 1)  # a box joins the previous frame's sign it overlaps this much
@@ -83,7 +83,7 @@ class SignsConfig(StageConfig):
     reuse_iou: float = option(0.7, 0, 1)  # a proposal this close to one of the last frame takes its class ...
     refresh: int = option(3, 0)  # ... for at most this many frames in a row (0: classify every proposal each frame)
     threads: int = option(2, 1)  # classifier threads
-    ocr: bool = True  # read the text on signs (speed-limit numbers, STOP) with the text recogniser (else the classifier alone)
+    ocr: bool = True  # read the signs' text (speed-limit numbers, STOP) with the text recogniser
     ocr_model: str = ""  # its ONNX file (default: the bundled assets/models/ppocr-rec.onnx)
     read_px: int = option(20, 4)  # text is read on proposals at least this tall, px ...
     read_stop: float = option(0.05, 0, 1)  # ... STOP on those at least this likely a stop sign
@@ -164,12 +164,11 @@ class SignClassifier:
 
 
 #: P(not read | shown), P(read | not shown) of a speed limit's number (GTSRB crops: 3 of
-#: 24 speed limits read under 0.25, two of them blurred by motion; no number read on the 18
-#: other signs, but house numbers and plates stand beside roads) and of STOP (GTSDB: 1 of
-#: 14 stop proposals read under 0.4, none of 25 other red proposals over 0.01)
+#: 24 speed limits read under 0.25, two of them blurred by motion; no number read on the 15
+#: signs that show none, but house numbers and plates stand beside roads) and of STOP
+#: (GTSDB: 1 of 14 stop proposals read under 0.4, none of 25 other red proposals over 0.01)
 NUMBER_READ = (0.1, 0.1)
 STOP_READ = (0.15, 0.02)
-NUMBER, WORD = 1, 2  # what of a look has been read (Looks.read bits)
 
 
 def text_evidence(probs: np.ndarray, seen: np.ndarray, shows: np.ndarray, rates: tuple[float, float]) -> np.ndarray:
@@ -239,7 +238,7 @@ class Looks:
     boxes: np.ndarray  # (M, 4) xyxy px
     probs: np.ndarray  # (M, K) class probabilities
     age: np.ndarray  # (M,) frames since each was last classified
-    read: np.ndarray  # (M,) int8: what of it has been read as text since (NUMBER, WORD bits)
+    read: np.ndarray  # (M,) whether its text has been read since
 
 
 @dataclass
@@ -355,13 +354,14 @@ class Signs(Stage):
         if vehicles is not None and len(vehicles) and len(cand):
             # inside a vehicle's box, under its top third: its lamps, plates and panels; a sign
             # standing in front of a truck or bus is higher up
-            low = ((cand[:, 1] + cand[:, 3]) / 2)[:, None] > (vehicles[:, 1] + (vehicles[:, 3] - vehicles[:, 1]) / 3)[None]
+            third = vehicles[:, 1] + (vehicles[:, 3] - vehicles[:, 1]) / 3
+            low = ((cand[:, 1] + cand[:, 3]) / 2)[:, None] > third[None, :]
             inside = box_intersection(cand, vehicles) >= c.on_vehicle * box_area(cand)[:, None]
             ok &= ~(inside & low).any(axis=1)
         cand, family, coco = cand[ok], family[ok], coco[ok]
         probs = np.zeros((len(cand), len(self.net.classes)), np.float32)
         age = np.zeros(len(cand), np.int64)
-        read = np.zeros(len(cand), np.int8)
+        read = np.zeros(len(cand), bool)
         fresh = np.ones(len(cand), bool)
         if known is not None and len(known.boxes) and len(cand):
             iou = box_iou(cand, known.boxes)
@@ -372,9 +372,8 @@ class Signs(Stage):
         probs[fresh] = self.classify(image, cand[fresh], family[fresh])
         # the text is read on every proposal that may show it, once per look, before the
         # signs are called: the classifier is unsure of real signs cropped tightly
-        unread = (read & (WORD | NUMBER)) == 0
-        probs[unread] = self.read_text(image, cand[unread], probs[unread])
-        read[unread] |= WORD | NUMBER
+        probs[~read] = self.read_text(image, cand[~read], probs[~read])
+        read[:] = True
         fused = self.net.with_detector(probs, coco)
         _, score, sign = self.net.decide(fused)
         ok = np.flatnonzero(sign & (score >= c.min_score))

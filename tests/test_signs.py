@@ -342,7 +342,7 @@ def test_a_number_is_read_once_per_look(monkeypatch):
     monkeypatch.setattr(stage.reader, "read", counted)
     img = scene_with("limit_60", 48, (400, 60), seed=3)
     *_, looks = stage.find(img)
-    assert len(calls) == 1 and (looks.read & 1).all()  # every look marked read
+    assert len(calls) == 1 and looks.read.all()  # every look marked read
     for _ in range(3):  # the look is taken over: its reading too
         boxes, probs, _, looks = stage.find(img, known=looks)
     assert len(calls) == 1
