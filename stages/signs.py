@@ -212,12 +212,14 @@ def with_values(probs: np.ndarray, limits: list, rows: np.ndarray, read, shows: 
     return out.astype(probs.dtype)
 
 
-def same_object(boxes: np.ndarray, score: np.ndarray) -> np.ndarray:
+def same_object(boxes: np.ndarray, score: np.ndarray, alone: np.ndarray | None = None) -> np.ndarray:
     """For each box the index of the box whose reading it shares: nested and overlapping
     proposals of one object (most of the smaller inside the larger) are read once, in the
-    box with the best ``score`` among them."""
+    box with the best ``score`` among them; boxes ``alone`` marks share with none."""
     area = box_area(boxes)
     same = box_intersection(boxes, boxes) >= 0.7 * np.minimum(area[:, None], area[None, :])
+    if alone is not None:
+        same &= ~(alone[:, None] | alone[None, :]) | np.eye(len(boxes), dtype=bool)
     leader = np.arange(len(boxes))
     for i in np.argsort(-np.asarray(score), kind="stable"):
         if leader[i] == i:
@@ -239,6 +241,7 @@ class Looks:
     probs: np.ndarray  # (M, K) class probabilities
     age: np.ndarray  # (M,) frames since each was last classified
     read: np.ndarray  # (M,) whether its text has been read since
+    stop: np.ndarray  # (M,) how surely STOP was read on it (NaN: not read)
 
 
 @dataclass
@@ -362,23 +365,29 @@ class Signs(Stage):
         probs = np.zeros((len(cand), len(self.net.classes)), np.float32)
         age = np.zeros(len(cand), np.int64)
         read = np.zeros(len(cand), bool)
+        stop = np.full(len(cand), np.nan)
         fresh = np.ones(len(cand), bool)
         if known is not None and len(known.boxes) and len(cand):
             iou = box_iou(cand, known.boxes)
             j = iou.argmax(axis=1)
             reuse = (iou[np.arange(len(cand)), j] >= c.reuse_iou) & (known.age[j] < c.refresh)
             probs[reuse], age[reuse], read[reuse] = known.probs[j[reuse]], known.age[j[reuse]] + 1, known.read[j[reuse]]
+            stop[reuse] = known.stop[j[reuse]]
             fresh = ~reuse
         probs[fresh] = self.classify(image, cand[fresh], family[fresh])
         # the text is read on every proposal that may show it, once per look, before the
-        # signs are called: the classifier is unsure of real signs cropped tightly
-        probs[~read] = self.read_text(image, cand[~read], probs[~read])
-        read[:] = True
+        # signs are called: the classifier is unsure of real signs cropped tightly. STOP
+        # weighs after the detector's witness, which it may contradict (the detector takes
+        # round red signs for stop signs)
+        probs[~read] = self.read_values(image, cand[~read], probs[~read])
         fused = self.net.with_detector(probs, coco)
+        stop[~read] = self.read_stop(image, cand[~read], fused[~read], family[~read] == DETECTOR)
+        read[:] = True
+        fused = self.with_stop(fused, stop)
         _, score, sign = self.net.decide(fused)
         ok = np.flatnonzero(sign & (score >= c.min_score))
         ok = ok[one_per_sign(cand[ok], score[ok], c.overlap)]
-        looks = Looks(cand.copy(), probs.copy(), age, read)  # the classifier's own reading, before the detector's
+        looks = Looks(cand.copy(), probs.copy(), age, read, stop)  # before the detector's witness and STOP
         boxes = np.array([refine(image, b, c.chroma, c.share) for b in cand[ok]]).reshape(-1, 4)
         return boxes, fused[ok], cand, looks
 
@@ -408,29 +417,42 @@ class Signs(Stage):
         return with_values(probs, net.limits, rows, read, net.shows_number)
 
     def read_text(self, image: np.ndarray, boxes: np.ndarray, probs: np.ndarray) -> np.ndarray:
-        """``probs (N, K)`` of ``boxes`` with STOP and the numbers read (:meth:`read_words`,
-        :meth:`read_values`)."""
-        return self.read_values(image, boxes, self.read_words(image, boxes, probs))
+        """``probs (N, K)`` of ``boxes`` with the numbers and STOP read (:meth:`read_values`,
+        :meth:`read_stop`), as :meth:`find` reads a proposal without a detector's witness."""
+        probs = self.read_values(image, boxes, probs)
+        return self.with_stop(probs, self.read_stop(image, boxes, probs))
 
-    def read_words(self, image: np.ndarray, boxes: np.ndarray, probs: np.ndarray) -> np.ndarray:
-        """``probs (N, K)`` of ``boxes`` with STOP read as text (:func:`text_evidence`,
-        :data:`STOP_READ`) where a box at least ``read_px`` tall may be a stop sign
-        (``read_stop`` of its probability); unchanged without :attr:`reader`."""
+    def read_stop(self, image: np.ndarray, boxes: np.ndarray, probs: np.ndarray,
+                  alone: np.ndarray | None = None) -> np.ndarray:
+        """``(N,)`` how surely STOP reads on each box at least ``read_px`` tall that may be
+        a stop sign (``read_stop`` of its probability in ``probs (N, K)``), NaN on the others
+        and without :attr:`reader`. Nested proposals of one object are read once, but for
+        those ``alone`` marks (the detector's boxes, looser than the paint's: a reading of
+        theirs is no reading of the sign's outline)."""
+        seen = np.full(len(probs), np.nan)
         if self.reader is None or not len(probs):
-            return probs
+            return seen
         stop = self.net.classes.index("stop")
         rows = np.flatnonzero((probs[:, stop] >= self.config.read_stop)
                               & (boxes[:, 3] - boxes[:, 1] >= self.config.read_px))
         if not len(rows):
+            return seen
+        leader = same_object(boxes[rows], probs[rows, stop], None if alone is None else alone[rows])
+        first = np.unique(leader)
+        got = np.zeros(len(rows))
+        got[first] = self.reader.read(image, boxes[rows[first]], ("STOP",), "octagon")[:, 0]
+        seen[rows] = got[leader]
+        return seen
+
+    def with_stop(self, probs: np.ndarray, seen: np.ndarray) -> np.ndarray:
+        """``probs (N, K)`` with the STOP readings ``seen (N,)`` (NaN: none) as evidence
+        (:func:`text_evidence`, :data:`STOP_READ`)."""
+        rows = np.flatnonzero(np.isfinite(seen))
+        if not len(rows):
             return probs
         out = probs.copy()
-        leader = same_object(boxes[rows], probs[rows, stop])
-        read = np.unique(leader)
-        seen = np.zeros(len(rows))
-        seen[read] = self.reader.read(image, boxes[rows[read]], ("STOP",), "octagon")[:, 0]
-        seen = seen[leader]
-        shows = (np.arange(len(self.net.classes)) == stop).astype(np.float64)
-        out[rows] = text_evidence(probs[rows].astype(np.float64), seen, shows, STOP_READ)
+        shows = (np.arange(len(self.net.classes)) == self.net.classes.index("stop")).astype(np.float64)
+        out[rows] = text_evidence(probs[rows].astype(np.float64), seen[rows], shows, STOP_READ)
         return out
 
     def process(self, ctx: Context) -> dict:

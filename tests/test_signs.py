@@ -250,9 +250,9 @@ def test_eval_gtsdb_on_real_frames():
     rc, out, err = _eval(str(data_path("gtsdb")))
     assert rc == 0, err
     m = json.loads(out.strip().splitlines()[-1])
-    # measured 2026-12-22: recall 0.47, precision 0.88, stop 0.80, speed limits 0.71 with every value right
+    # measured 2026-12-22: recall 0.47, precision 0.91, stop 0.80, speed limits 0.71 with every value right
     # (unread: 0.39, 0.81, 0.53, 0.65 and 0.73)
-    assert m["frames"] >= 38 and m["stop_recall"] >= 0.7 and m["precision"] >= 0.8 and m["speed_limit_recall"] >= 0.6
+    assert m["frames"] >= 38 and m["stop_recall"] >= 0.7 and m["precision"] >= 0.85 and m["speed_limit_recall"] >= 0.6
     assert m["speed_limit_value_accuracy"] >= 0.85
 
 
@@ -390,3 +390,16 @@ def test_paint_low_inside_a_vehicle_is_no_sign():
     # a sign standing in front of a tall vehicle, in the top third of its box, stays
     bus = np.array([[360.0, 90.0, 480.0, 330.0]])
     assert len(Signs().find(img, vehicles=bus)[0]) == 1
+
+
+def test_stop_unread_outweighs_the_detectors_stop_sign():
+    # the detector takes round red things for stop signs: where no STOP is read, it is none
+    img = scene_with("stop", 56, (300, 80), seed=2)
+    blob = img.copy()
+    cv2.circle(blob, (328, 108), 27, (40, 40, 200), -1)  # the same place, red, no word
+    box = np.array([[300.0, 80.0, 356.0, 136.0]])
+    for image, is_stop in ((blob, False), (img, True)):
+        stage = Signs()
+        _, probs, _, _ = stage.find(image, extra=box, extra_score=np.array([0.6]))
+        kinds = [stage.net.kinds[stage.net.classes[int(b)]]["kind"] for b in stage.net.decide(probs)[0]]
+        assert ("stop" in kinds) == is_stop, kinds
