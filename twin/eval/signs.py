@@ -15,7 +15,10 @@ there: a sign called ``other`` where no label is (a direction or information sig
 left out of the precision, not counted false; a call of any other kind is.
 
 **Classification** (GTSRB: ``gt.csv`` with ``Filename;Width;Height;Roi.X1;Roi.Y1;Roi.X2;
-Roi.Y2;ClassId``): each crop's labelled box goes to the stage's classifier. ``accuracy``
+Roi.Y2;ClassId``): each crop's labelled box goes to the stage's classifier (as a proposal
+from sign paint: GTSRB's classes are Germany's, none a US plate), its probabilities are
+taken given that it is a sign, its text is read as the stage reads it, and the stage's
+rule calls it (the kind first, then the value within it). ``accuracy``
 is the share whose kind is right and, for speed limits, whose value is too; also
 ``kind_accuracy``, ``confusion`` (true class -> called class -> count) and
 ``ms_per_crop``.
