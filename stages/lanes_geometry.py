@@ -395,7 +395,7 @@ def _solve3(m: np.ndarray, v: np.ndarray) -> np.ndarray | None:
     if not np.isfinite(det) or det == 0.0:
         return None
     yi_fz, dz_yg, ez_yh = y * i - f * z, d * z - y * g, e * z - y * h
-    return np.array([x * ei_fh - b * yi_fz + c * (y * h - e * z),
+    return np.array([x * ei_fh - b * yi_fz - c * ez_yh,
                      a * yi_fz - x * di_fg + c * dz_yg,
                      a * ez_yh - b * dz_yg + x * dh_eg]) / det
 
