@@ -18,6 +18,7 @@ from .indicator import Indicator
 from .lanes import Lanes
 from .lead import Lead
 from .lift import Lift
+from .markings import Markings
 from .motion import Motion
 from .pose import Pose
 from .signs import Signs
@@ -25,7 +26,7 @@ from .stereo import Stereo
 from .track import Track
 from .traffic_lights import TrafficLights
 
-STAGES: dict[str, type[Stage]] = {s.name: s for s in (Detect, Lift, Track, Stereo, Lanes, TrafficLights, Signs,
+STAGES: dict[str, type[Stage]] = {s.name: s for s in (Detect, Lift, Track, Stereo, Lanes, Markings, TrafficLights, Signs,
                                                         Brake, Indicator, Pose, Flow, Ego, Motion, Lead, Events)}
 for _stage in STAGES.values():
     check_declarations(_stage)

@@ -76,6 +76,25 @@ def test_boxes_in_class_colour_and_objects_in_the_birds_eye_view(video, run_dir)
     assert _near(img[int(ego_row), layout.cam_w + int(ego_col)], palette.EGO)
 
 
+def test_markings_painted_in_the_birds_eye_view(run_dir):
+    from twin.marking_shapes import to_ego
+
+    from .test_viewer_rerun import MARKINGS
+
+    run = RunFolder(run_dir)
+    layout = Layout.fit(640, 360)
+    frame = run[3]
+    painted = FrameRenderer(run, layout).draw(Frame.model_validate({**frame.model_dump(), "markings": MARKINGS}))
+    bare = FrameRenderer(run, layout).draw(frame)
+    # inside the stop line, a crosswalk bar and the left arrow's head, in the marking's (u, v)
+    for m, uv in zip(MARKINGS, [(0.0, 1.0), (0.0, 1.5), (0.65, 0.68)]):
+        x, y, _ = to_ego([np.array([uv])], m["position"], m.get("heading", 0.0))[0][0]
+        col, row = np.round(layout.grid.to_bev(np.array([[x, y]]))[0]).astype(int)
+        assert _near(painted[row, layout.cam_w + col], palette.MARKING, 25), m["kind"]
+        assert not _near(bare[row, layout.cam_w + col], palette.MARKING, 25), m["kind"]
+    assert (painted[:, :layout.cam_w] != bare[:, :layout.cam_w]).any()  # outlined in the camera view too
+
+
 def test_units_change_the_labels():
     assert speed_text(10.0) == "10.0 m/s"
     assert speed_text(10.0, "kmh") == "36.0 km/h"

@@ -20,7 +20,7 @@ def test_minimal_frame_defaults_are_explicit_unknowns():
     assert (o.motion, o.brake, o.indicator, o.subclass) == ("unknown",) * 4
     assert o.center is None and o.speed is None
     doc = json.loads(f.model_dump_json())
-    assert doc["schema_version"] == "1.5"
+    assert doc["schema_version"] == "1.6"
 
 
 @pytest.mark.parametrize("patch", [

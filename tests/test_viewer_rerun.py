@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from twin import palette
+from twin.marking_shapes import shape
 from twin.viewer.rerun_view import RecordingWriter, blueprint, encode_image, record_run, write_recording
 from twin.viewer.run_folder import (MeshLibrary, RunFolder, dash_strips, ego_lane_surface, ego_poses, indicator_lit,
                                     lane_strips, read_glb, road_surface, write_glb)
@@ -194,6 +195,36 @@ def test_entities_cleared_when_empty(tmp_path, run_dir):
     assert rows["/world/ego/meshes/motorcycle"][1]["InstancePoses3D:scales"] == [[0.0, 0.0, 0.0]]
     assert rows["/world/ego/traffic_lights"][2]["Boxes3D:centers"] == []
     assert "/world/ego/camera/image" in rows and "EncodedImage:blob" not in rows["/world/ego/camera/image"][0]
+
+
+# a stop line, a crosswalk and a left arrow on the sample's road, off its lane lines and objects
+MARKINGS = [{"kind": "stop_line", "position": [18.0, 0.3, 0.0], "length": 0.5, "width": 3.0, "heading": 0.02},
+            {"kind": "crosswalk", "position": [44.0, 1.5, 0.0], "length": 3.0, "width": 6.0, "heading": 0.05},
+            {"kind": "arrow", "arrow": "left", "position": [5.0, 0.0, 0.0], "length": 5.0, "width": 1.2}]
+
+
+def with_markings(src: Path, dst: Path, frames: int = 3, on: int = 1) -> Path:
+    """The first ``frames`` frames of the run ``src`` (no images) as the run ``dst``, with
+    :data:`MARKINGS` on frame ``on`` only."""
+    (dst / "frames").mkdir(parents=True)
+    for i in range(frames):
+        doc = json.loads((Path(src) / "frames" / f"{i:06d}.json").read_text())
+        doc.update(image=None, debug={}, markings=MARKINGS if i == on else [])
+        (dst / "frames" / f"{i:06d}.json").write_text(json.dumps(doc))
+    return dst
+
+
+def test_markings_outlined_and_cleared(tmp_path, run_dir):
+    static, rows = read_recording(write_recording(with_markings(run_dir, tmp_path / "run"), tmp_path / "m.rrd"))
+    marks = rows["/world/ego/markings"]
+    strips = marks[1]["LineStrips3D:strips"]
+    assert len(strips) == sum(len(shape(m["kind"], m.get("arrow", "none"), m["width"])) for m in MARKINGS) == 1 + 6 + 2
+    assert all(np.allclose(s[0], s[-1]) for s in strips)  # closed outlines
+    assert all(s[0][2] > 0 for s in strips)  # on the road, over its surface
+    assert [lbl for lbl in marks[1]["LineStrips3D:labels"] if lbl] == ["left arrow"]
+    style = static["/world/ego/markings"]
+    assert _rgb(style["LineStrips3D:colors"][0]) == palette.MARKING and style["LineStrips3D:show_labels"] == [True]
+    assert 0 not in marks and marks[2]["LineStrips3D:strips"] == []  # none before, cleared after
 
 
 def test_blueprint_and_stats(recording):

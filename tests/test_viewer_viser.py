@@ -10,9 +10,12 @@ import numpy as np
 import pytest
 
 from twin import palette
+from twin.marking_shapes import shape
 from twin.viewer.run_folder import indicator_lit, yaw_quat_wxyz
 from twin.viewer.screenshots import free_port, sample_run
 from twin.viewer.viser_view import HeadlessClient, ViserTwin
+
+from .test_viewer_rerun import MARKINGS, with_markings
 
 FRAMES = 12
 
@@ -110,6 +113,26 @@ def test_layers_hide_groups(twin):
     twin.layers["objects"].value = True
     twin._apply_layer("objects")
     assert twin.groups["objects"].handle.visible is True
+
+
+def test_markings_layer(run_dir, tmp_path):
+    t = ViserTwin(with_markings(run_dir, tmp_path / "run"), port=free_port(), camera_image=False)
+    try:
+        t.show(1)
+        node = t._batched["markings"].handle
+        edges = sum(len(p) for m in MARKINGS for p in shape(m["kind"], m.get("arrow", "none"), m["width"]))
+        assert node.name.startswith("/ego/markings/") and node.points.shape == (edges, 2, 3)
+        assert node.visible and tuple(node.colors) == palette.MARKING
+        assert "3 markings" in t.info.content
+        t.layers["markings"].value = False
+        t._apply_layer("markings")
+        assert t.groups["markings"].handle.visible is False
+        t.layers["markings"].value = True
+        t._apply_layer("markings")
+        t.show(2)  # no markings on this frame
+        assert t.groups["markings"].handle.visible is True and not node.visible
+    finally:
+        t.stop()
 
 
 def test_pick_fills_info_panel(twin):

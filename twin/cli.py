@@ -150,7 +150,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
     if args.frames < 1:
         raise InputError("--frames must be at least 1")
     out = synthesize(Path(args.out), frames=args.frames, seed=args.seed, preset=args.preset,
-                     progress=not args.quiet, cones=args.cones)
+                     progress=not args.quiet, cones=args.cones, markings=args.markings)
     print(f"wrote {args.frames} synthetic frames ({args.preset}, seed {args.seed}) to {out}")
     return 0
 
@@ -337,6 +337,8 @@ def parser() -> argparse.ArgumentParser:
                    help="small = 640x360 for tests, kitti = 1242x375 for benchmarks (default: %(default)s)")
     s.add_argument("--cones", action="store_true",
                    help="add a row of traffic cones at the ego lane's edge every block (the rest is unchanged)")
+    s.add_argument("--markings", action="store_true",
+                   help="paint stop lines, crosswalks and lane arrows on the road every block (the rest is unchanged)")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_synth)
 

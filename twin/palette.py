@@ -1,5 +1,5 @@
 """The one palette: the viewers (Rerun, Viser, the screenshots) and the stages' debug
-drawings take every class, lane, light and sign colour from here, so they agree.
+drawings take every class, lane, marking, light and sign colour from here, so they agree.
 
 All colours are RGB ``uint8`` tuples; :func:`rgba` adds an alpha channel and
 :func:`to_bgr` converts for OpenCV drawing.
@@ -33,6 +33,7 @@ LANE_COLORS: dict[str, RGB] = {"white": (245, 245, 245), "yellow": (250, 190, 20
 ROAD = (72, 74, 80)
 EGO_LANE = (58, 84, 128)  # the lane the ego drives in, drawn over the road
 GROUND = (120, 138, 112)
+MARKING = (235, 235, 235)  # road paint (twin.marking_shapes): a shade under the lane lines, so both read
 
 # traffic-light lamp (twin.schema.LightState); "off" is the dark housing colour
 LIGHT_COLORS: dict[str, RGB] = {"red": (255, 30, 30), "yellow": (255, 185, 0), "green": (30, 230, 90),

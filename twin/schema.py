@@ -17,7 +17,7 @@ from typing import Annotated, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
-SCHEMA_VERSION = "1.5"
+SCHEMA_VERSION = "1.6"
 SCHEMA_FILE = Path(__file__).with_name("scene.schema.json")
 
 Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
@@ -42,6 +42,8 @@ IndicatorState = Literal["none", "left", "right", "hazard", "unknown"]
 LaneColor = Literal["white", "yellow", "unknown"]
 LaneStyle = Literal["solid", "dashed", "double", "unknown"]
 LaneSide = Literal["ego_left", "ego_right", "other", "unknown"]
+MarkingKind = Literal["stop_line", "crosswalk", "arrow"]
+ArrowKind = Literal["straight", "left", "right", "straight_left", "straight_right", "none", "unknown"]
 SignKind = Literal["stop", "speed_limit", "end_of_limit", "yield", "no_entry", "speed_bump", "warning", "other",
                    "unknown"]
 
@@ -143,6 +145,21 @@ class Sign(Model):
     position: Vec3 | None = Field(None, description="plate centre in the ego frame, m")
 
 
+class Marking(Model):
+    """A marking painted on the road (schema 1.6): a stop line across a lane, a crosswalk's
+    stripes, or a lane arrow. Its footprint is a rectangle on the road: ``length`` along
+    ``heading`` (the road's direction where it lies), ``width`` across it."""
+
+    track_id: int | None = None
+    kind: MarkingKind
+    arrow: ArrowKind = Field("none", description="where an arrow points (as the driver reads it); none for other kinds")
+    position: Vec3 = Field(description="footprint centre on the road in the ego frame, m")
+    length: float = Field(gt=0, description="extent along the road, m")
+    width: float = Field(gt=0, description="extent across the road, m")
+    heading: float = Field(0.0, description="the road's direction at the marking, rad, ego frame (0: along x)")
+    score: float = Field(1.0, ge=0, le=1)
+
+
 class Lane(Model):
     id: int = Field(description="lane-line id, stable across frames where tracked")
     points: list[Vec3] = Field(description="polyline on the ground in the ego frame, m, near to far")
@@ -189,6 +206,7 @@ class Frame(Model):
     objects: list[Object] = Field(default_factory=list)
     traffic_lights: list[TrafficLight] = Field(default_factory=list)
     signs: list[Sign] = Field(default_factory=list)
+    markings: list[Marking] = Field(default_factory=list, description="road-surface markings (schema 1.6)")
     events: list[Event] = Field(default_factory=list)
     lead: Lead | None = Field(None, description="the lead object, where one is in the ego's path")
     debug: dict[str, RunPath] = Field(default_factory=dict, description="debug image name -> path relative to the run folder")

@@ -14,6 +14,7 @@ Entity tree (Z-up world = the ego frame of the first frame; timelines ``frame`` 
     world/ego/road                          road surface between the outer lane lines
     world/ego/ego_lane                      the ego's lane (between ego_left and ego_right)
     world/ego/lanes                         LineStrips3D, lane colours, dashes cut out
+    world/ego/markings                      LineStrips3D, outlines of the road paint (arrows labelled)
     world/ego/objects/CLASS                 Boxes3D (yaw; label: class, track id, speed)
     world/ego/objects/CLASS/labels          the labels, shown above the boxes
     world/ego/meshes/CLASS                  class mesh (static) + InstancePoses3D per frame
@@ -64,9 +65,9 @@ from twin.vocab import COCO_KEYPOINTS, COCO_SKELETON, WARNING_EVENTS
 
 from .run_folder import (FOLLOW_EYE, LABEL_LIFT, MESH_FOR_SIGN, MeshLibrary, Odometry, RunFolder, bind_address,
                          check_port, confident_keypoints, ego_lane_surface, fixture_placement, lamp_cubes, lamp_size,
-                         lane_strips, light_label, mat_to_quat_xyzw, mesh_for, object_label, object_placement,
-                         object_size, port_open, posed, read_image, road_surface, server_port, sign_label, url_host,
-                         velocity_arrow, yaw_quat_xyzw)
+                         lane_strips, light_label, marking_label, marking_polygons, mat_to_quat_xyzw, mesh_for,
+                         object_label, object_placement, object_size, port_open, posed, read_image, road_surface,
+                         server_port, sign_label, url_host, velocity_arrow, yaw_quat_xyzw)
 
 APP_ID = "twin"
 EGO_MESH_OFFSET = (-0.9, 0.0, 0.0)  # the ego car's centre behind the camera, m
@@ -141,8 +142,8 @@ def blueprint(debug_names: list[str] = (), *, play_state: str | None = None, pan
                                          "- /world/ego/camera/image/signs",
                                          "- /world/ego/camera/image/skeletons/**"])
     camera = rrb.Spatial2DView(name="camera", origin="world/ego/camera/image",
-                               contents=["$origin/**", "/world/ego/lanes", "/world/ego/objects/**",
-                                         "/world/ego/traffic_lights", "/world/ego/signs"])
+                               contents=["$origin/**", "/world/ego/lanes", "/world/ego/markings",
+                                         "/world/ego/objects/**", "/world/ego/traffic_lights", "/world/ego/signs"])
     below = [rrb.Spatial2DView(name=n, origin=f"debug/{n}") for n in debug_names]
     below += [rrb.TimeSeriesView(name="ego speed, lead gap", origin="plots"), rrb.TextLogView(name="events", origin="events")]
     right = rrb.Vertical(camera, rrb.Tabs(*below), row_shares=[3, 2])
@@ -311,6 +312,7 @@ class RecordingWriter:
             rec.log("plots/lead_gap", rr.Scalars(frame.lead.distance))
         self._camera(frame)
         self._lanes(frame, pose.odometer)
+        self._markings(frame)
         self._objects(frame)
         self._traffic_lights(frame)
         self._signs(frame)
@@ -364,6 +366,18 @@ class RecordingWriter:
             if mesh is not None:
                 self._row(path, "Mesh3D", style={"albedo_factor": palette.rgba(colour)},
                           vertex_positions=mesh[0], triangle_indices=mesh[1])
+
+    def _markings(self, frame) -> None:
+        strips, labels = [], []
+        for m in frame.markings:
+            for k, p in enumerate(marking_polygons(m)):
+                strips.append((np.vstack([p, p[:1]]) + [0.0, 0.0, 0.02]).astype(np.float32))  # closed, on the road
+                labels.append(marking_label(m) if k == 0 else "")  # one label a marking; empty ones are not drawn
+        if strips:
+            # labels shown however many strips: a crosswalk alone has several bars
+            self._row("world/ego/markings", "LineStrips3D",
+                      style={"radii": [0.04], "colors": [palette.MARKING], "show_labels": True},
+                      strips=strips, labels=labels)
 
     def _objects(self, frame) -> None:
         f32 = np.float32

@@ -5,8 +5,8 @@ by ``twin run``, or the ``truth/`` folder of a ``twin synth`` sequence), resolve
 paths (only to files inside the run folder, or the source folder for camera images),
 decodes images, integrates the ego's odometry into a world pose, loads the class meshes
 of ``assets/meshes`` and turns scene fields into drawable pieces (dashed lane strips, lamp
-cubes, labels, skeletons); it also holds the address checks of the viewers' servers.
-Nothing here imports stage code.
+cubes, labels, skeletons, road-marking polygons); it also holds the address checks of the
+viewers' servers. Nothing here imports stage code.
 
 Frames: ego frame (x forward, y left, z up, m); the world frame is the ego frame of the
 first frame, Z up, with the ego moved by its logged speed and yaw rate.
@@ -29,10 +29,10 @@ from typing import Iterator
 
 import numpy as np
 
-from twin import palette
+from twin import marking_shapes, palette
 from twin.errors import InputError
 from twin.geometry import rot_z
-from twin.schema import Frame, Keypoint, Lane, Object, load_frame
+from twin.schema import Frame, Keypoint, Lane, Marking, Object, load_frame
 from twin.units import DEFAULT_UNITS, speed_label, speed_text, to_units
 from twin.vocab import COCO_KEYPOINTS, COCO_SKELETON, DASH_LENGTH, DASH_PERIOD, MOTOR_VEHICLES
 
@@ -968,6 +968,25 @@ def ego_lane_surface(lanes: list[Lane], z: float = 0.01,
     if not side:
         return None
     return lane_band(side.get("ego_left"), side.get("ego_right"), z=z, behind=behind)
+
+
+# markings ------------------------------------------------------------------------------
+def marking_polygons(m: Marking) -> list[np.ndarray]:
+    """The painted polygons ``(K, 3)`` of a road marking in the ego frame, as
+    :mod:`twin.marking_shapes` shapes them; an arrow whose direction is not known is drawn as
+    its footprint (``length`` by ``width``), there being no shape to draw."""
+    if m.kind == "arrow" and m.arrow not in marking_shapes.ARROWS:
+        h, w = m.length / 2, m.width / 2
+        polys = [np.array([(-h, -w), (h, -w), (h, w), (-h, w)])]
+    else:
+        polys = marking_shapes.shape(m.kind, m.arrow, m.width)
+    return marking_shapes.to_ego(polys, m.position, m.heading)
+
+
+def marking_label(m: Marking) -> str:
+    """Where an arrow points ("left arrow", "straight & right arrow"); empty for stop lines
+    and crosswalks, whose shape says what they are."""
+    return f"{m.arrow.replace('_', ' & ')} arrow" if m.kind == "arrow" else ""
 
 
 # pedestrians ---------------------------------------------------------------------------

@@ -1,13 +1,13 @@
 """``twin render``: a run folder as an annotated MP4, the camera beside a bird's-eye view.
 
 The camera panel is the frame's image with the scene drawn over it: boxes in their class
-colour labelled with track id, speed and motion state, lane lines projected into the
-image, traffic lights and signs, and the frame's events as banners (warnings in red). The
-bird's-eye view beside it shows the objects, lanes, road, lights and signs around the
-ego. Like the other viewers it reads the scene JSON alone, through
-:class:`~.run_folder.RunFolder` (which also decides which image files may be read), and
-no stage code. Frames go through OpenCV's ``mp4v`` encoder into a temporary file beside
-the output, renamed into place when the last frame is written.
+colour labelled with track id, speed and motion state, lane lines and the outlines of
+road markings projected into the image, traffic lights and signs, and the frame's events
+as banners (warnings in red). The bird's-eye view beside it shows the objects, lanes,
+road markings, road, lights and signs around the ego. Like the other viewers it reads the
+scene JSON alone, through :class:`~.run_folder.RunFolder` (which also decides which image
+files may be read), and no stage code. Frames go through OpenCV's ``mp4v`` encoder into a
+temporary file beside the output, renamed into place when the last frame is written.
 
 Convention: images BGR uint8, sizes even (the encoder's chroma is subsampled 2x2). The
 camera panel is the frame's image scaled to the panel: a scene pixel ``(u, v)`` lands at
@@ -40,8 +40,8 @@ from twin.units import DEFAULT_UNITS, check_units, speed_text
 from twin.vocab import WARNING_EVENTS, size_prior
 
 from .run_folder import (RunFolder, Odometry, box_corners, ego_lane_surface, lane_strips, lead_label, light_label,
-                         object_label, object_size, read_image, resample_polyline, road_surface, sign_label,
-                         skeleton_segments, velocity_arrow)
+                         marking_polygons, object_label, object_size, read_image, resample_polyline, road_surface,
+                         sign_label, skeleton_segments, velocity_arrow)
 
 BEV_BACK, BEV_FAR = 6.0, 60.0  # m of road shown behind and ahead of the ego
 BEV_SPAN = 30.0  # m across at the camera panel's own size
@@ -230,6 +230,12 @@ class FrameRenderer:
             for strip in lane_strips(lane, odometer):
                 for line in self._project(cam, resample_polyline(strip, 1.0)[0], scale):
                     cv2.polylines(img, [line], False, color, thick, cv2.LINE_AA)
+        paint = palette.to_bgr(palette.MARKING)
+        for m in frame.markings:  # outlines, not filled: the paint itself stays visible in the image
+            for p in marking_polygons(m):
+                ring = resample_polyline(np.vstack([p, p[:1]]), 0.5)[0]  # edges bend under lens distortion
+                for line in self._project(cam, ring, scale):
+                    cv2.polylines(img, [line], False, paint, max(1, thick // 2), cv2.LINE_AA)
 
         def box(b, rgb: palette.RGB, text: str, outline: bool = False) -> None:
             x1, y1 = np.round(np.array([b.x1, b.y1]) * scale).astype(int)
@@ -316,6 +322,9 @@ class FrameRenderer:
             color = palette.to_bgr(palette.lane_color(lane.color))
             for strip in lane_strips(lane, odometer):
                 cv2.polylines(img, [px(strip).reshape(-1, 1, 2)], False, color, thick, cv2.LINE_AA)
+        for m in frame.markings:
+            for p in marking_polygons(m):  # one at a time: fillPoly leaves where polygons overlap unfilled
+                cv2.fillPoly(img, [px(p).reshape(-1, 1, 2)], palette.to_bgr(palette.MARKING), cv2.LINE_AA)
 
         r = max(3, int(round(0.6 / grid.resolution)))  # lights and signs: 1.2 m marks
         for tl in frame.traffic_lights:

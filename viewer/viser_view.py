@@ -3,18 +3,20 @@
     twin view RUN_DIR --viser [--host 127.0.0.1] [--port 8080]
 
 Scene: a world grid and ground, the ego (integrated odometry) carrying the road surface
-and lane lines as flat ribbons (dashes cut out of dashed lines), one node per object
-track with its class mesh from ``assets/meshes`` (stretched to the object's box, tinted
-by class), a label, lamp cubes lit by brake / blinking indicator state; traffic lights
-with the lamp of their state lit, signs with their value, velocity arrows, pedestrian
-skeletons. GUI: play/pause, frame slider, playback speed, follow-ego camera, per-layer
-toggles, the camera image, and an info panel for the object last clicked.
+and lane lines as flat ribbons (dashes cut out of dashed lines) and the outlines of the
+road markings (stop lines, crosswalks, arrows), one node per object track with its class
+mesh from ``assets/meshes`` (stretched to the object's box, tinted by class), a label,
+lamp cubes lit by brake / blinking indicator state; traffic lights with the lamp of their
+state lit, signs with their value, velocity arrows, pedestrian skeletons. GUI:
+play/pause, frame slider, playback speed, follow-ego camera, per-layer toggles, the
+camera image, and an info panel for the object last clicked.
 
 Updates are differential: each track keeps its scene nodes and gets only what changed
-(pose, size, label text, lamp visibility); batched layers (lanes, arrows, skeletons) send
-one array each. The server binds 127.0.0.1 unless told otherwise; a port outside
-1..65535 or a host that does not resolve is an InputError, a busy port is replaced by a
-free one (said on stderr), and :attr:`ViserTwin.url` is the address really served.
+(pose, size, label text, lamp visibility); batched layers (lanes, markings, arrows,
+skeletons) send one array each. The server binds 127.0.0.1 unless told otherwise; a port
+outside 1..65535 or a host that does not resolve is an InputError, a busy port is
+replaced by a free one (said on stderr), and :attr:`ViserTwin.url` is the address really
+served.
 """
 
 from __future__ import annotations
@@ -33,12 +35,12 @@ from twin.vocab import MOTOR_VEHICLES, WARNING_EVENTS
 
 from .run_folder import (FOLLOW_EYE, LABEL_LIFT, LAMP_SLOTS, MESH_FOR_CLASS, MESH_FOR_SIGN, EgoPose, MeshLibrary,
                          Odometry, RunFolder, bind_address, check_port, ego_lane_surface, fixture_placement,
-                         lamp_offsets, lamp_size, lamps_lit, lane_strips, lead_label, light_label, mat_to_quat_xyzw,
-                         object_info, object_label, object_size, read_image, ribbon, road_surface, server_port,
-                         posed, sign_label, skeleton_segments, url_host, velocity_arrow, yaw_quat_wxyz)
+                         lamp_offsets, lamp_size, lamps_lit, lane_strips, lead_label, light_label, marking_polygons,
+                         mat_to_quat_xyzw, object_info, object_label, object_size, read_image, ribbon, road_surface,
+                         server_port, posed, sign_label, skeleton_segments, url_host, velocity_arrow, yaw_quat_wxyz)
 
-LAYERS = ("road & lanes", "objects", "labels", "velocity", "lamps", "traffic lights", "signs", "skeletons",
-          "point clouds", "camera image")
+LAYERS = ("road & lanes", "objects", "labels", "velocity", "lamps", "traffic lights", "signs", "markings",
+          "skeletons", "point clouds", "camera image")
 LAYERS_OFF = ("point clouds",)  # heavy (every point, every frame): on demand
 EGO_MESH_OFFSET = (-0.9, 0.0, 0.0)
 LANE_WIDTH = 0.15  # m, painted line
@@ -172,7 +174,8 @@ class ViserTwin:
             sc.add_box("/ego/vehicle", color=palette.EGO, dimensions=(4.5, 1.8, 1.5),
                        position=(EGO_MESH_OFFSET[0], 0.0, 0.75))
         self.groups = {name: _Node(sc.add_frame(f"/ego/{name}", show_axes=False))
-                       for name in ("road", "lanes", "objects", "velocity", "skeletons", "lights", "signs", "points")}
+                       for name in ("road", "lanes", "markings", "objects", "velocity", "skeletons", "lights", "signs",
+                                    "points")}
         f0 = self.frames[0]
         T = np.asarray(f0.camera.T_ego_cam)
         k = f0.camera.intrinsics
@@ -245,7 +248,7 @@ class ViserTwin:
             on = self.layer(name)
             group = {"road & lanes": ("road", "lanes"), "objects": ("objects",), "velocity": ("velocity",),
                      "skeletons": ("skeletons",), "traffic lights": ("lights",), "signs": ("signs",),
-                     "point clouds": ("points",)}.get(name, ())
+                     "markings": ("markings",), "point clouds": ("points",)}.get(name, ())
             for g in group:
                 self.groups[g].set("visible", on)
             if name == "labels":
@@ -323,6 +326,7 @@ class ViserTwin:
                 self._set(self.ego, "wxyz", yaw_quat_wxyz(pose.yaw))
                 self._camera(frame)
                 self._lanes(frame, pose)
+                self._markings(frame)
                 seen: set[str] = set()
                 self._objects(frame, seen)
                 self._lights(frame, seen)
@@ -416,6 +420,12 @@ class ViserTwin:
         self._mesh_batch("lanes", "lanes", by_color)
         self._surface("road", "/ego/road/surface", road_surface(frame.lanes), palette.ROAD)
         self._surface("ego_lane", "/ego/road/ego_lane", ego_lane_surface(frame.lanes), palette.EGO_LANE)
+
+    def _markings(self, frame) -> None:
+        """Every marking's outline as line segments, a little above the road surface."""
+        segs = [np.stack([p, np.roll(p, -1, axis=0)], axis=1) for m in frame.markings for p in marking_polygons(m)]
+        points = np.concatenate(segs) + [0.0, 0.0, 0.02] if segs else np.zeros((0, 2, 3))
+        self._batch_lines("markings", "lines", points.astype(np.float32), palette.MARKING)
 
     def _surface(self, key: str, path: str, mesh, colour) -> None:
         """A flat road mesh, its vertices sent only when they changed (an empty triangle
@@ -634,7 +644,8 @@ class ViserTwin:
         self.info.content = (f"**frame {frame.index}** ({i + 1}/{len(self.frames)}) · t = {frame.timestamp:.2f} s  \n"
                              f"ego {speed_text(frame.ego.speed, self.units)} · {len(frame.objects)} objects · "
                              f"{len(frame.lanes)} lanes · "
-                             f"{len(frame.traffic_lights)} lights · {len(frame.signs)} signs  \n"
+                             f"{len(frame.traffic_lights)} lights · {len(frame.signs)} signs · "
+                             f"{len(frame.markings)} markings  \n"
                              f"{lead_label(frame.lead, self.units)}{events}"
                              + (f"  \n*{self.run.timing_note}*" if self.run.timing_note else ""))
         if self.selected:

@@ -21,6 +21,7 @@ EVALUATIONS: dict[str, str] = {
     "lights": "twin.eval.lights",
     "signs": "twin.eval.signs",
     "events": "twin.eval.events",
+    "markings": "twin.eval.markings",
     "pose": "twin.eval.pose",
     "roadside": "twin.eval.roadside",
 }

@@ -32,7 +32,7 @@ def frame_name(index: int) -> str:
 
 
 def synthesize(out: Path, frames: int = 60, seed: int = 0, preset: str = "small",
-               progress: bool = False, cones: bool = False) -> Path:
+               progress: bool = False, cones: bool = False, markings: bool = False) -> Path:
     """Render ``frames`` stereo frames of the seeded scenario into ``out`` with their truth.
 
     Deterministic: the same arguments give byte-identical files. Frames are rendered and
@@ -44,7 +44,7 @@ def synthesize(out: Path, frames: int = 60, seed: int = 0, preset: str = "small"
     p = get_preset(preset)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    scenario = Scenario(seed, p.name, cones=cones)
+    scenario = Scenario(seed, p.name, cones=cones, markings=markings)
     calib = scenario.calibration
     save_calibration(calib, out / "calib.yaml")
     left = Renderer(calib.camera, scenario)
@@ -75,6 +75,6 @@ def synthesize(out: Path, frames: int = 60, seed: int = 0, preset: str = "small"
         "preset": p.name, "frames": int(frames), "fps": FPS, "width": p.width, "height": p.height,
         "baseline": BASELINE, "road": {"curvature": scenario.road.curvature,
                                        "lanes_left": scenario.road.lanes_left},
-        "speed_unit": scenario.unit, **({"cones": True} if cones else {}),
+        "speed_unit": scenario.unit, **({"cones": True} if cones else {}), **({"markings": True} if markings else {}),
     })
     return out

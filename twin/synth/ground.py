@@ -18,6 +18,7 @@ from functools import lru_cache
 
 import cv2
 
+from .. import marking_shapes as marks
 from ..vocab import DASH_LENGTH, DASH_PERIOD
 from . import world as W
 from .textures import RipMap, RipSampler, periodic_noise
@@ -52,8 +53,40 @@ def _periodic_cum(x, period, length):
     return n * x.dtype.type(length) + np.clip(x - n * x.dtype.type(period), 0.0, length)
 
 
+class Paint:
+    """One road marking's shape, box-filtered over any footprint: a summed-area table of
+    its mask at 2 cm, so the painted share of a pixel's footprint is four lookups."""
+
+    RES = 0.02  # m per texel
+
+    def __init__(self, spec: "W.MarkingSpec"):
+        mask, self.u0, self.v0 = marks.raster(marks.shape(spec.kind, spec.arrow, spec.width), self.RES, pad=self.RES)
+        self.sat = np.pad(mask, ((1, 0), (1, 0))).cumsum(0).cumsum(1)
+        self.u1 = self.u0 + mask.shape[0] * self.RES
+        self.v1 = self.v0 + mask.shape[1] * self.RES
+        self.s, self.d = spec.s, spec.d
+
+    def _sat(self, u, v):
+        """The table at ``(u, v)`` m (bilinear, clamped to the shape's extent)."""
+        r = np.clip((u - self.u0) / self.RES, 0, self.sat.shape[0] - 1.001)
+        c = np.clip((v - self.v0) / self.RES, 0, self.sat.shape[1] - 1.001)
+        r0, c0 = r.astype(np.int64), c.astype(np.int64)
+        fr, fc = r - r0, c - c0
+        t = self.sat
+        return ((1 - fr) * ((1 - fc) * t[r0, c0] + fc * t[r0, c0 + 1])
+                + fr * ((1 - fc) * t[r0 + 1, c0] + fc * t[r0 + 1, c0 + 1]))
+
+    def coverage(self, s, d, fs, fd) -> np.ndarray:
+        """Painted share of the footprints ``[s ± fs/2] x [d ± fd/2]`` (road coordinates)."""
+        u, v = s - self.s, d - self.d
+        ua, ub, va, vb = u - fs / 2, u + fs / 2, v - fd / 2, v + fd / 2
+        area = self._sat(ub, vb) - self._sat(ua, vb) - self._sat(ub, va) + self._sat(ua, va)
+        return np.clip(area * self.RES**2 / (fs * fd), 0.0, 1.0)
+
+
 class GroundShader:
-    def __init__(self, camera, road: "W.Road", seed: int):
+    def __init__(self, camera, road: "W.Road", seed: int, markings=None):
+        """``markings``: arc length of the ego -> the road markings around it (none if None)."""
         k = camera.intrinsics
         self.width, self.height = k.width, k.height
         uu, vv = np.meshgrid(np.arange(k.width, dtype=np.float64), np.arange(k.height, dtype=np.float64))
@@ -147,6 +180,9 @@ class GroundShader:
         self.base = (base * keep).astype(np.float32)
         self.amp = amp.astype(np.float32)
         self.texture = RipSampler(_ground_ripmap(seed), ds, d, fs, fd)
+        self.paint_near = markings
+        self._paint: dict[int, Paint] = {}
+        self.white = (np.array(WHITE_PAINT, float) * keep).astype(np.float32)
 
     def shade(self, s_ego: float) -> np.ndarray:
         """Colours (N, 3) float32 of the ground pixels ``self.idx`` with the ego at ``s_ego``."""
@@ -165,8 +201,25 @@ class GroundShader:
         cj = (_periodic_cum(p + fs / 2, JOINT_PERIOD, JOINT_WIDTH)
               - _periodic_cum(p - fs / 2, JOINT_PERIOD, JOINT_WIDTH)) / fs
         col[sub] *= (1.0 - dark * cj)[:, None]
+        if self.paint_near is not None:
+            self._markings(col, noise, s_ego)
         col += self.haze
         return col
+
+    def _markings(self, col: np.ndarray, noise: np.ndarray, s_ego: float) -> None:
+        specs = self.paint_near(s_ego)
+        # the shapes of the markings around the ego only: memory stays flat along the drive
+        self._paint = {m.track_id: self._paint.get(m.track_id) or Paint(m) for m in specs}
+        s = self.ds + s_ego
+        for paint in self._paint.values():
+            near = np.flatnonzero((s + self.fs / 2 > paint.s + paint.u0) & (s - self.fs / 2 < paint.s + paint.u1)
+                                  & (self.d + self.fd / 2 > paint.d + paint.v0)
+                                  & (self.d - self.fd / 2 < paint.d + paint.v1))
+            if not len(near):
+                continue
+            c = paint.coverage(s[near], self.d[near], self.fs[near], self.fd[near]).astype(np.float32)[:, None]
+            ptex = (1.0 + 0.04 * noise[near])[:, None]
+            col[near] = col[near] * (1 - c) + c * self.white[near] * ptex
 
     def draw(self, img: np.ndarray, s_ego: float) -> None:
         col = cv2.convertScaleAbs(self.shade(s_ego))  # rounds and saturates to uint8

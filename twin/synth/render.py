@@ -60,7 +60,8 @@ class Renderer:
         self.camera = camera
         self.K = camera.intrinsics.K
         self.width, self.height = camera.intrinsics.width, camera.intrinsics.height
-        self.ground = GroundShader(camera, scenario.road, scenario.seed)
+        self.ground = GroundShader(camera, scenario.road, scenario.seed,
+                                   scenario.paint_near if scenario.markings else None)
         self.sky = Sky(camera, scenario.seed, self.ground.rays)
         self.ground.rays = None
 

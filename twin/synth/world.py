@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .. import marking_shapes as marks
 from .. import schema
 from ..calib import Calibration
 from ..geometry import Camera, Intrinsics, rot_z, transform
@@ -263,6 +264,16 @@ class SignSpec:
 
 
 @dataclass(frozen=True)
+class MarkingSpec:
+    track_id: int
+    s: float  # anchor along the road, m
+    d: float  # anchor across the road, m (left positive)
+    kind: str  # twin.schema.MarkingKind
+    arrow: str = "none"
+    width: float = LANE_WIDTH  # across the road, m (stop lines and crosswalks)
+
+
+@dataclass(frozen=True)
 class ConeSpec:
     track_id: int
     s: float
@@ -323,12 +334,16 @@ class Scenario:
     ``100 * (block + 2) + slot``: parked vehicles (slots 0-7), pedestrian (10), speed-limit
     sign (20), stop sign (21), traffic light (30) and, with ``cones``, a row of traffic
     cones at the ego lane's right edge (40-44; drawn from a random stream of their own, so
-    the rest of the world is the same with or without them).
+    the rest of the world is the same with or without them). With ``markings``, paint on the
+    road (50-59, a stream of their own too): a stop line at the stop sign, a stop line and a
+    crosswalk before the traffic light, and an arrow in each lane of the ego's direction 12
+    and 30 m before that stop line.
     """
 
-    def __init__(self, seed: int = 0, preset: str = "small", cones: bool = False):
+    def __init__(self, seed: int = 0, preset: str = "small", cones: bool = False, markings: bool = False):
         self.seed = int(seed)
         self.cones = bool(cones)
+        self.markings = bool(markings)
         self.preset = get_preset(preset)
         self.calibration = calibration(self.preset)
         self.camera = self.calibration.camera
@@ -358,6 +373,7 @@ class Scenario:
             self.movers.append(VehicleSpec(5, "car", str(rng.choice(CAR_TYPES)), colour(tuple(PALETTE)),
                                            2 * LANE_WIDTH, Kinematics.plan(14.0 + rng.uniform(-2, 2), 12.0)))
         self._blocks: dict[int, tuple] = {}
+        self._paint: dict[int, tuple[MarkingSpec, ...]] = {}
 
     # -- furniture -------------------------------------------------------------
 
@@ -421,6 +437,41 @@ class Scenario:
             self._blocks.pop(next(iter(self._blocks)))
         self._blocks[b] = out
         return out
+
+    def paint(self, b: int) -> tuple[MarkingSpec, ...]:
+        """The road markings of block ``b`` (none without ``markings``; cached)."""
+        if not self.markings:
+            return ()
+        if b not in self._paint:
+            rng = np.random.default_rng([_entropy(self.seed), 4, b + (1 << 20)])
+            base, tid = b * BLOCK, 100 * (b + 2) + 50
+            right, left = RIGHT_LINE, self.road.yellow_d  # the ego's side of the road
+            across, mid = left - right, (left + right) / 2
+            stop = base + LIGHT_AT - 6.0
+            items = [MarkingSpec(tid, base + STOP_SIGN_AT + 1.0, mid, "stop_line", width=across),
+                     MarkingSpec(tid + 1, stop, mid, "stop_line", width=across),
+                     MarkingSpec(tid + 2, stop + 0.5 + marks.STRIPE_LENGTH / 2 + 1.0,
+                                 (left + KERB_RIGHT) / 2, "crosswalk", width=left - KERB_RIGHT)]
+            lanes = self.road.lanes_left + 1
+            for j, back in enumerate((12.0, 30.0)):
+                for lane in range(lanes):
+                    if lane == 0:
+                        arrow = ("straight", "straight_right", "right")[int(rng.integers(3))]
+                    elif lane == lanes - 1:
+                        arrow = ("straight", "straight_left", "left")[int(rng.integers(3))]
+                    else:
+                        arrow = "straight"
+                    items.append(MarkingSpec(tid + 3 + j * lanes + lane, stop - back - marks.ARROW_LENGTH / 2,
+                                             lane * LANE_WIDTH, "arrow", arrow))
+            if len(self._paint) > 16:
+                self._paint.pop(next(iter(self._paint)))
+            self._paint[b] = tuple(items)
+        return self._paint[b]
+
+    def paint_near(self, s_e: float) -> list[MarkingSpec]:
+        """The road markings of the blocks around arc length ``s_e``."""
+        b0 = math.floor(s_e / BLOCK)
+        return [m for b in range(b0 - 1, b0 + 3) for m in self.paint(b)]
 
     # -- per-frame state ---------------------------------------------------------
 
@@ -603,7 +654,26 @@ class Scenario:
             index=state.index, timestamp=_r(state.t, 6), image=image, camera=self.schema_camera(),
             ego=schema.EgoState(speed=_r(state.ego_speed, 6), yaw_rate=_r(state.ego_yaw_rate, 8), source="synthetic"),
             lanes=self.lanes(), objects=sorted(objects, key=key), traffic_lights=sorted(lights, key=key),
-            signs=sorted(signs, key=key), stages=["synth"])
+            signs=sorted(signs, key=key), markings=self._marking_truth(state), stages=["synth"])
+
+    def _marking_truth(self, state: SceneState) -> list[schema.Marking]:
+        """The markings on the road ahead in the image (their anchor or far end), up to ``TRUTH_RANGE``."""
+        cam = self.camera
+        k = cam.intrinsics
+        out = []
+        for m in self.paint_near(state.ego_s):
+            ds = m.s - state.ego_s
+            if not 0.0 < ds < TRUTH_RANGE:
+                continue
+            length, width = marks.footprint(m.kind, m.arrow, m.width)
+            x, y, psi = (float(v) for v in self.road.to_ego(ds, m.d))
+            ends = np.column_stack(self.road.to_ego(np.array([ds, ds + length / 2]), m.d)[:2] + (np.zeros(2),))
+            uv, front = cam.project_ego(ends)  # the anchor, or the far end where the near part is out of view
+            if not np.any(front & (0 <= uv[:, 0]) & (uv[:, 0] < k.width) & (0 <= uv[:, 1]) & (uv[:, 1] < k.height)):
+                continue
+            out.append(schema.Marking(track_id=m.track_id, kind=m.kind, arrow=m.arrow, position=[_r(x, 4), _r(y, 4), 0.0],
+                                      length=_r(length, 4), width=_r(width, 4), heading=_r(psi, 6)))
+        return out
 
 
 def _r(v: float, nd: int) -> float:

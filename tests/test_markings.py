@@ -1,0 +1,141 @@
+import numpy as np
+import pytest
+
+from stages.markings import Markings, MarkingsConfig, find_markings, on_road, runs
+from twin import marking_shapes as marks
+from twin.eval.markings import score
+from twin.stage import Context, FrameInput
+from twin.synth import Renderer, Scenario
+
+
+def paint_view(c: MarkingsConfig, items) -> np.ndarray:
+    """A bird's-eye paint mask with each (kind, arrow, width, x, y) painted where it lies."""
+    import cv2
+
+    rows, cols = int(round((c.far - c.near) / c.resolution)), int(round(2 * c.half_width / c.resolution))
+    view = np.zeros((rows, cols), np.uint8)
+    for kind, arrow, width, x, y in items:
+        for p in marks.shape(kind, arrow, width):
+            ij = np.column_stack(((c.half_width - (y + p[:, 1])) / c.resolution, (c.far - (x + p[:, 0])) / c.resolution))
+            cv2.fillPoly(view, [np.round(ij).astype(np.int32)], 1)
+    return view > 0
+
+
+def test_shapes_have_their_sizes():
+    assert marks.footprint("stop_line", width=7.0) == pytest.approx((marks.STOP_LINE_DEPTH, 7.0))
+    assert marks.footprint("arrow", "straight") == pytest.approx((marks.ARROW_LENGTH, 0.8))
+    assert len(marks.crosswalk_shape(6.0)) == 6  # 0.5 m bars with 0.5 m gaps
+    left, right = marks.extent(marks.arrow_shape("left")), marks.extent(marks.arrow_shape("right"))
+    assert left[3] > 1.0 > -left[2] and right[2] < -1.0 < -right[3]  # the branch on its side
+    poly = marks.to_ego(marks.shape("stop_line", width=2.0), [10.0, 1.0, 0.0], np.pi / 2)[0]
+    assert np.ptp(poly[:, 0]) == pytest.approx(2.0) and np.ptp(poly[:, 1]) == pytest.approx(0.5)
+
+
+def test_runs_lists_every_run_of_every_row():
+    m = np.array([[0, 1, 1, 0, 1], [1, 0, 0, 0, 0]], bool)
+    assert runs(m).tolist() == [[0, 1, 3], [0, 4, 5], [1, 0, 1]]
+
+
+@pytest.mark.parametrize("arrow", marks.ARROWS)
+def test_each_kind_is_found_where_it_lies(arrow):
+    c = MarkingsConfig()
+    items = [("stop_line", "none", 7.0, 20.0, 1.75), ("crosswalk", "none", 8.0, 25.0, 0.0), ("arrow", arrow, 3.5, 10.0, 0.0),
+             ("arrow", "straight", 3.5, 10.0, 3.5)]
+    found = find_markings(paint_view(c, items), c, {a: marks.raster(marks.arrow_shape(a), c.resolution)
+                                                      for a in marks.ARROWS})
+    kinds = sorted((m["kind"], m["arrow"]) for m in found)
+    assert kinds == sorted([("stop_line", "none"), ("crosswalk", "none"), ("arrow", arrow), ("arrow", "straight")])
+    for m in found:
+        truth = min((t for t in items if t[0] == m["kind"] and (m["kind"] != "arrow" or t[1] == m["arrow"])),
+                    key=lambda t: abs(t[4] - m["y"]))
+        assert m["x"] == pytest.approx(truth[3], abs=0.15)
+        assert m["y"] == pytest.approx(truth[4], abs=0.15 if m["kind"] == "arrow" else 0.3)
+
+
+def test_lane_lines_dashes_and_bars_are_no_markings():
+    c = MarkingsConfig()
+    view = np.zeros((int((c.far - c.near) / c.resolution), int(2 * c.half_width / c.resolution)), bool)
+    view[:, 165:168] = True  # a solid line, 0.15 m wide
+    view[100:160, 235:238] = True  # a 3 m dash
+    view[100:160, 280:293] = True  # a lone bar 0.65 m wide, 3 m long: no arrow, it has no head
+    assert find_markings(view, c, {a: marks.raster(marks.arrow_shape(a), c.resolution) for a in marks.ARROWS}) == []
+
+
+def test_only_paint_on_the_road_the_lines_bound_counts():
+    lanes = [{"coeffs": [1.75, 0.0, 0.0], "style": "solid"}, {"coeffs": [-1.75, 0.0, 0.0], "style": "solid"}]
+    assert on_road(lanes, 10.0, 0.0) and on_road(lanes, 10.0, 2.4)
+    assert not on_road(lanes, 10.0, -4.0) and not on_road(lanes, 10.0, 4.0)
+    assert on_road(lanes[:1], 10.0, -4.0)  # one line says nothing of the road's width
+    lanes[0]["style"] = "dashed"  # another lane lies beyond it
+    assert on_road(lanes, 10.0, 5.0) and not on_road(lanes, 10.0, 6.5)
+
+
+def test_the_synthetic_world_paints_markings_only_when_asked():
+    plain, painted = Scenario(0, "small"), Scenario(0, "small", markings=True)
+    index = 30  # 3 s in: the first arrows are 10-20 m ahead
+    assert plain.truth(plain.state(index)).markings == []
+    truth = painted.truth(painted.state(index))
+    assert {m.kind for m in truth.markings} >= {"arrow"}
+    # the rest of the world is the same
+    assert plain.truth(plain.state(index)).objects == truth.objects
+    a = Renderer(plain.camera, plain).render(plain.state(index))
+    b = Renderer(painted.camera, painted).render(painted.state(index))
+    changed = np.any(a != b, axis=2)
+    assert changed.any() and not changed[: int(plain.camera.horizon_v())].any()  # paint lies on the road
+
+
+def test_the_stage_finds_the_painted_arrows_of_a_synthetic_frame():
+    sc = Scenario(0, "kitti", markings=True)
+    state = sc.state(20)  # three arrows 11 m ahead, one in each lane
+    truth = sc.truth(state)
+    image = Renderer(sc.camera, sc).render(state)
+    objects = [o.model_dump() | {"key": i} for i, o in enumerate(truth.objects)]
+    frame = FrameInput(20, 2.0, sc.calibration, load_image=lambda: image)
+    out = Markings().process(Context(frame, None, {"objects": objects}))["markings"]
+    near = [m for m in truth.markings if 5 < m.position[0] < 20 and m.kind == "arrow"]
+    assert len(near) == 3
+    for m in near:
+        hit = [f for f in out if f["kind"] == "arrow" and np.hypot(f["position"][0] - m.position[0],
+                                                                    f["position"][1] - m.position[1]) < 1.0]
+        assert hit and hit[0]["arrow"] == m.arrow
+
+
+def test_the_evaluation_pairs_by_kind_and_place_and_forgives_the_hidden():
+    class Cam:
+        def project_ego(self, p):
+            return np.array([[100.0 * p[0][1] + 500, 300.0 - p[0][0]]]), np.array([True])
+
+    car = {"box": {"x1": 400.0, "y1": 0.0, "x2": 600.0, "y2": 300.0}, "center": [8.0, 0.0, 0.7]}
+    truth = [{"markings": [
+        {"kind": "arrow", "arrow": "left", "position": [12.0, 3.5, 0.0], "width": 2.3},
+        {"kind": "stop_line", "arrow": "none", "position": [20.0, 0.0, 0.0], "width": 7.0},  # behind the car
+    ], "objects": [car]}]
+    found = [{"markings": [
+        {"kind": "arrow", "arrow": "straight", "position": [12.4, 3.3, 0.0]},
+        {"kind": "stop_line", "arrow": "none", "position": [20.3, 2.0, 0.0]},
+        {"kind": "crosswalk", "arrow": "none", "position": [15.0, 0.0, 0.0]},
+    ]}]
+    out = score(truth, found, Cam(), 5.0, 25.0)
+    assert out["arrow_recall"] == 1.0 and out["arrow_accuracy"] == 0.0
+    assert out["stop_line_true"] == 0 and out["stop_line_precision"] is None  # found behind the car: neither
+    assert out["crosswalk_precision"] == 0.0
+
+
+def test_a_stop_line_parted_by_a_car_is_one_and_a_bright_edge_is_none():
+    c = MarkingsConfig()
+    templates = {a: marks.raster(marks.arrow_shape(a), c.resolution) for a in marks.ARROWS}
+    paint = paint_view(c, [("stop_line", "none", 8.0, 15.0, 0.0)])
+    paint[:, 170:230] = False  # a car on it hides its middle
+    view = np.where(paint, 200.0, 90.0).astype(np.float32)
+    valid = np.ones_like(paint)
+    valid[:, 170:230] = False
+    (line,) = find_markings(paint, c, templates, view, valid)
+    assert line["kind"] == "stop_line" and line["width"] == pytest.approx(8.0, abs=0.1)
+    assert line["y"] == pytest.approx(0.0, abs=0.1)
+    # a sidewalk's bright edge along a dark car's body: bright beyond it too, so no paint bar
+    view[:] = 90.0
+    view[:200, 250:320] = 170.0  # the sidewalk, up to row 200 ...
+    view[200:, 250:320] = 20.0  # ... and the car below it
+    edge = np.zeros_like(paint)
+    edge[190:200, 250:320] = True  # where the sidewalk stands out of the dark car's mean
+    assert find_markings(edge, c, templates, view, np.ones_like(paint)) == []
