@@ -6,6 +6,8 @@ event this frame, with the distance to them (ego x, m) where there is one:
 - ``stop_sign_ahead``: a stop sign ahead within ``stop_distance``;
 - ``speed_bump_ahead``: a speed-bump or hump sign within ``bump_distance``;
 - ``red_light_ahead``: a red light facing the ego within ``light_distance``;
+- ``crosswalk_ahead``: a crosswalk painted across the ego's path (within
+  ``path_half_width`` of its end) within ``crosswalk_distance``;
 - ``speed_limit``: the limit in force, from the last speed-limit sign passed within
   ``limit_distance`` until an end-of-limit sign or another limit (no distance);
 - ``over_speed_limit``: the ego faster than that limit by more than ``speed_tolerance``;
@@ -50,6 +52,7 @@ class EventsConfig(StageConfig):
     stop_distance: float = option(40.0, gt=0)  # m: stop sign ahead within this
     bump_distance: float = option(50.0, gt=0)  # m: speed-bump sign ahead within this
     light_distance: float = option(60.0, gt=0)  # m: red light ahead within this
+    crosswalk_distance: float = option(25.0, gt=0)  # m: crosswalk across the path within this
     limit_distance: float = option(60.0, gt=0)  # m: a speed-limit sign this close sets the limit in force
     speed_tolerance: float = option(1.5, 0)  # m/s over the limit before over_speed_limit
     path_half_width: float = option(1.5, gt=0)  # m either side of the driven arc where no ego lane is seen
@@ -94,6 +97,12 @@ def causes(scene: dict, limit: dict | None, c: EventsConfig, scale: float = 1.0)
         if d is not None and tl.get("state") == "red" and tl.get("facing") != "back" and d <= c.light_distance * scale:
             out.append({"kind": "red_light_ahead", "distance": d, "track_id": tl.get("track_id"),
                         "message": f"red light in {d:.0f} m"})
+    for m in scene.get("markings") or []:
+        x, y = m["position"][:2]
+        if m.get("kind") == "crosswalk" and 0 < x <= c.crosswalk_distance * scale and \
+                abs(y) <= m["width"] / 2 + c.path_half_width:
+            out.append({"kind": "crosswalk_ahead", "distance": float(x), "track_id": m.get("track_id"),
+                        "message": f"crosswalk in {x:.0f} m"})
     ego = scene.get("ego") or {}
     if limit is not None:
         unit = limit["unit"] if limit["unit"] != "unknown" else "km/h"
@@ -154,6 +163,7 @@ def present(scene: dict) -> set[str]:
     keys |= {f"pedestrian_in_path:{o.get('track_id')}" for o in scene.get("objects") or [] if o.get("cls") == "person"}
     kind = {"stop": "stop_sign_ahead", "speed_bump": "speed_bump_ahead"}
     keys |= {f"{kind[s['kind']]}:{s.get('track_id')}" for s in scene.get("signs") or [] if s.get("kind") in kind}
+    keys |= {f"crosswalk_ahead:{m.get('track_id')}" for m in scene.get("markings") or [] if m.get("kind") == "crosswalk"}
     return keys
 
 
@@ -166,7 +176,7 @@ def same_cause(held: dict, now: Held) -> bool:
 
 #: events held through frames where their cause is not seen (detections that can drop out
 #: for a frame); the lead's events and the speed limit end with their cause
-HELD = frozenset({"stop_sign_ahead", "speed_bump_ahead", "red_light_ahead", "pedestrian_in_path"})
+HELD = frozenset({"stop_sign_ahead", "speed_bump_ahead", "red_light_ahead", "pedestrian_in_path", "crosswalk_ahead"})
 
 
 @dataclass
@@ -217,13 +227,13 @@ class EventLatch:
 
 
 class Events(Stage):
-    """Driver events from signs, lights, people, the lead and the ego speed, with hysteresis."""
+    """Driver events from signs, lights, crosswalks, people, the lead and the ego speed, with hysteresis."""
 
     name = "events"
     Config = EventsConfig
     uses = ("signs.position", "signs.kind", "signs.value", "signs.unit", "signs.track_id", "traffic_lights.position",
             "traffic_lights.state", "traffic_lights.facing", "objects.center", "objects.velocity", "objects.brake",
-            "lanes", "lead", "ego")
+            "lanes", "lead", "ego", "markings")
     provides = ("events",)
     stateful = True
     state_types = (EventLatch, Held)

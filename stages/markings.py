@@ -8,7 +8,8 @@ against the arrows of :mod:`twin.marking_shapes`. Paint is what stands out brigh
 road around it; the image inside vehicles' and people's boxes is not road and is left out.
 
 Only paint on the road the lane lines found bound counts (a kerb, a verge or a parking
-lot is not the road).
+lot is not the road), and in a video only what is found in two frames, the track moved by
+the ego's motion between them (paint stays where it is; clutter rarely does).
 
 Convention: the view's rows run from ``far`` (top) to ``near`` m ahead, its columns from
 ``half_width`` m left to as far right, ``resolution`` m a cell; results in the ego frame.
@@ -17,12 +18,13 @@ Convention: the view's rows run from ``far`` (top) to ``near`` m ahead, its colu
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
 from twin import marking_shapes as marks
+from twin.errors import InputError
 from twin.geometry import Camera
 from twin.stage import Context, Stage, StageConfig, option
 
@@ -40,8 +42,96 @@ class MarkingsConfig(StageConfig):
     bar_depth_max: float = option(1.2, gt=0)  # ... (the far ones smear along the road)
     stripes_min: int = option(3, 2)  # bars in a row that make a crosswalk ...
     stripe_regularity: float = option(0.2, gt=0)  # ... the spread of their pitch, of its mean, at most
-    crosswalk_depth: float = option(1.0, gt=0)  # m along the road a crosswalk's bars must reach
-    arrow_fit: float = option(0.5, 0, 1)  # the least overlap (IoU) of a blob with an arrow's shape
+    crosswalk_depth: float = option(1.0, gt=0)  # m along the road a crosswalk's bars must reach ...
+    crosswalk_fill: float = option(0.5, 0, 1)  # ... showing in at least this share of its rows
+    arrow_fit: float = option(0.5, 0, 1)  # the least overlap (IoU) of a blob with an arrow's shape ...
+    arrow_shift: float = option(0.5, 0)  # ... slid this far along the road (m) from centred on it
+    arrow_clearance: float = option(0.6, 0)  # m: an arrow's shaft lies this far from every lane line (in a lane's middle)
+    # a marking is reported once found in ``confirm`` frames (paint stays where it is; what
+    # is found once is mostly clutter), and carried, where the ego motion says where it went,
+    # through ``keep`` frames it is missed in
+    confirm: int = option(2, 1)
+    keep: int = option(2, 0)
+    max_speed: float = option(40.0, gt=0)  # m/s: without the ego's speed, how far a marking may come between frames
+
+
+@dataclass
+class MarkingTrack:
+    id: int
+    kind: str
+    x: float  # anchor in the ego frame of the last frame, m
+    y: float
+    length: float
+    width: float
+    score: float
+    votes: dict = field(default_factory=dict)  # arrow direction -> summed fit
+    hits: int = 1
+    misses: int = 0
+
+    def row(self, carried_fade: float = 0.8) -> dict:
+        arrow = max(self.votes, key=self.votes.get) if self.votes else "none"
+        return {"track_id": self.id, "kind": self.kind, "arrow": arrow, "x": self.x, "y": self.y,
+                "length": self.length, "width": self.width, "score": round(self.score * carried_fade**self.misses, 3)}
+
+
+@dataclass
+class MarkingTracker:
+    """Markings followed from frame to frame: paint stands still on the road, so each
+    track moves by the ego's motion (where it is known) and pairs with the nearest finding
+    of its kind; plain data."""
+
+    tracks: list[MarkingTrack] = field(default_factory=list)
+    next_id: int = 1
+    t: float | None = None  # time of the last frame, s
+
+    def update(self, found: list[dict], t: float, ego: dict | None, c: MarkingsConfig,
+               seen=lambda x, y: True) -> list[dict]:
+        """This frame's findings -> the markings to report (confirmed tracks, found, or
+        carried where ``seen(x, y)`` holds for its anchor or far end: the camera sees that spot)."""
+        dt = 0.0 if self.t is None else max(t - self.t, 0.0)
+        self.t = t
+        speed = (ego or {}).get("speed")
+        known = speed is not None
+        if known:  # a point at rest, seen from where the ego is now
+            turn = ((ego or {}).get("yaw_rate") or 0.0) * dt
+            cs, sn = math.cos(turn), math.sin(turn)
+            for tr in self.tracks:
+                x, y = tr.x - speed * dt, tr.y
+                tr.x, tr.y = cs * x + sn * y, -sn * x + cs * y
+        pairs = []
+        for i, tr in enumerate(self.tracks):
+            for j, f in enumerate(found):
+                if f["kind"] != tr.kind:
+                    continue
+                dx, dy = f["x"] - tr.x, abs(f["y"] - tr.y)
+                along = abs(dx) <= 1.0 + 0.05 * tr.x if known else -c.max_speed * dt - 1.0 <= dx <= 1.0
+                if along and dy <= (0.7 if tr.kind == "arrow" else max(tr.width / 2, 0.7)):
+                    pairs.append((dy + (abs(dx) if known else 0.1 * abs(dx)), i, j))
+        used_t, used_f = set(), set()
+        for _, i, j in sorted(pairs):
+            if i in used_t or j in used_f:
+                continue
+            used_t.add(i)
+            used_f.add(j)
+            tr, f = self.tracks[i], found[j]
+            tr.x, tr.y, tr.length, tr.width, tr.score = f["x"], f["y"], f["length"], f["width"], f["score"]
+            if f["arrow"] != "none":
+                tr.votes[f["arrow"]] = tr.votes.get(f["arrow"], 0.0) + f["score"]
+            tr.hits, tr.misses = tr.hits + 1, 0
+        for i, tr in enumerate(self.tracks):
+            if i not in used_t:
+                tr.misses += 1
+        # a missed one lives on only where the ego motion says where it went, and still ahead
+        self.tracks = [tr for i, tr in enumerate(self.tracks)
+                       if i in used_t or (known and tr.misses <= c.keep and tr.x >= c.near
+                                              and (seen(tr.x, tr.y) or seen(tr.x + tr.length / 2, tr.y)))]
+        for j, f in enumerate(found):
+            if j not in used_f:
+                votes = {f["arrow"]: f["score"]} if f["arrow"] != "none" else {}
+                self.tracks.append(MarkingTrack(self.next_id, f["kind"], f["x"], f["y"], f["length"], f["width"],
+                                                f["score"], votes))
+                self.next_id += 1
+        return [tr.row() for tr in self.tracks if tr.hits >= c.confirm]
 
 
 class Markings(Stage):
@@ -49,13 +139,21 @@ class Markings(Stage):
 
     name = "markings"
     Config = MarkingsConfig
-    uses = ("ground", "objects.box", "lanes")
+    uses = ("ground", "objects.box", "lanes", "ego")
     provides = ("markings",)
+    stateful = True
+    state_types = (MarkingTrack, MarkingTracker)
 
     def __init__(self, config: MarkingsConfig | None = None) -> None:
         super().__init__(config)
         c = self.config
+        if c.near >= c.far:
+            raise InputError(f"markings: the view must start nearer than it ends (near {c.near:g} m, far {c.far:g} m)")
+        if c.bar_depth_min > c.bar_depth_max:
+            raise InputError(f"markings: bar_depth_min {c.bar_depth_min:g} is above bar_depth_max {c.bar_depth_max:g}")
         self.templates = {a: marks.raster(marks.arrow_shape(a), c.resolution) for a in marks.ARROWS}
+        self._maps: tuple[bytes, tuple] | None = None  # a distorted camera's view tables, while it holds still
+        self.tracker = MarkingTracker()
 
     def process(self, ctx: Context) -> dict:
         c = self.config
@@ -63,37 +161,86 @@ class Markings(Stage):
         cam = ground.camera if ground is not None else ctx.calib.camera
         gray = cv2.cvtColor(ctx.frame.image, cv2.COLOR_BGR2GRAY) if ctx.frame.image.ndim == 3 else ctx.frame.image
         boxes = ctx.objects.xyxy if len(ctx.objects) else np.zeros((0, 4))
-        view, valid = bird_view(gray, cam, boxes, c)
+        view, valid = bird_view(gray, cam, boxes, c, self._view_maps(cam))
         paint = paint_mask(view, valid, c)
         found = find_markings(paint, c, self.templates, view, valid)
         lanes = ctx.get("lanes") or []
         heading = road_heading(lanes)
-        found = [m for m in found if on_road(lanes, m["x"], m["y"])]
+        found = [m for m in found if on_road(lanes, m["x"], m["y"])
+                 and (m["kind"] != "arrow" or off_lines(lanes, m["x"], m["y"], c.arrow_clearance))]
+        if ctx.frame.still:  # nothing to follow it from: what is found is what is reported
+            shown = [m | {"track_id": None} for m in found]
+        else:
+            shown = self.tracker.update(found, ctx.frame.timestamp, ctx.get("ego"), c, in_view(cam, gray.shape))
         rows = []
-        for m in found:
+        for m in shown:
             row = {k: v for k, v in m.items() if k not in ("x", "y")}
             rows.append(row | {"position": [round(m["x"], 3), round(m["y"], 3), 0.0],
                                "heading": round(heading(m["x"]), 4)})
         ctx.debug("markings", lambda: draw_view(view, paint, found, c))
         return {"markings": rows}
 
+    def state_dict(self) -> dict:
+        return {"tracker": self.tracker}
 
-def bird_view(gray: np.ndarray, cam: Camera, boxes: np.ndarray, c: MarkingsConfig) -> tuple[np.ndarray, np.ndarray]:
+    def load_state(self, state: dict | None) -> None:
+        self.tracker = state["tracker"] if state else MarkingTracker()
+
+    def cut(self) -> None:
+        self.tracker = MarkingTracker(next_id=self.tracker.next_id)
+
+    def _view_maps(self, cam: Camera) -> tuple[np.ndarray, np.ndarray] | None:
+        """The remap tables of a distorted camera (None for an undistorted one), made again
+        only when the camera moves (a calibrated plane holds still; a measured one does not)."""
+        if not cam.intrinsics.distorted:
+            return None
+        key = np.concatenate((cam.R.ravel(), cam.t, cam.intrinsics.K.ravel(), cam.intrinsics.dist)).tobytes()
+        if self._maps is None or self._maps[0] != key:
+            c = self.config
+            self._maps = key, distorted_maps(cam, int(round((c.far - c.near) / c.resolution)),
+                                             int(round(2 * c.half_width / c.resolution)), c)
+        return self._maps[1]
+
+
+def bird_view(gray: np.ndarray, cam: Camera, boxes: np.ndarray, c: MarkingsConfig,
+              maps: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The road ahead seen from above (float32 grey) and where it shows road: inside the
-    image, below the horizon, outside every object's box."""
+    image, below the horizon, outside every object's box. A distorted camera's image is
+    sampled through ``maps`` (:func:`distorted_maps`, made here if not given)."""
     rows = int(round((c.far - c.near) / c.resolution))
     cols = int(round(2 * c.half_width / c.resolution))
+    road = np.full(gray.shape[:2], 255, np.uint8)
+    for x1, y1, x2, y2 in np.round(boxes).astype(int):
+        road[max(y1, 0):max(y2 + 1, 0), max(x1, 0):max(x2 + 1, 0)] = 0
+    if cam.intrinsics.distorted:
+        mx, my = maps if maps is not None else distorted_maps(cam, rows, cols, c)
+        view = cv2.remap(gray, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        valid = cv2.remap(road, mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0) > 0
+        return view.astype(np.float32), valid
     # view cell (col j, row i) -> ego ground point: x = far - i·res, y = half_width - j·res
     A = np.array([[0.0, -c.resolution, c.far], [-c.resolution, 0.0, c.half_width], [0.0, 0.0, 1.0]])
     M = cam.ground_homography() @ A
     view = cv2.warpPerspective(gray, M, (cols, rows), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                borderMode=cv2.BORDER_CONSTANT, borderValue=0).astype(np.float32)
-    road = np.full(gray.shape[:2], 255, np.uint8)
-    for x1, y1, x2, y2 in np.round(boxes).astype(int):
-        road[max(y1, 0):max(y2 + 1, 0), max(x1, 0):max(x2 + 1, 0)] = 0
     valid = cv2.warpPerspective(road, M, (cols, rows), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
                                 borderMode=cv2.BORDER_CONSTANT, borderValue=0) > 0
     return view, valid
+
+
+def distorted_maps(cam: Camera, rows: int, cols: int, c: MarkingsConfig, step: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """cv2.remap tables from the view to the camera's distorted pixels: projected on a grid
+    of every ``step``-th cell and interpolated between (the lens bends smoothly), which
+    costs a fraction of projecting every cell of a plane that moves each frame."""
+    i = np.arange(0, rows + step, step, dtype=np.float64)
+    j = np.arange(0, cols + step, step, dtype=np.float64)
+    jj, ii = np.meshgrid(j, i)
+    xy = np.column_stack(((c.far - ii * c.resolution).ravel(), (c.half_width - jj * c.resolution).ravel()))
+    uv, ok = cam.project_ego(np.column_stack((xy, np.zeros(len(xy)))))
+    uv = np.where(ok[:, None], uv, -1e4).reshape(len(i), len(j), 2).astype(np.float32)
+    # every cell's place among the projected ones (grid corners aligned, unlike cv2.resize's)
+    fj, fi = np.meshgrid(np.arange(cols, dtype=np.float32) / step, np.arange(rows, dtype=np.float32) / step)
+    big = cv2.remap(uv, fj, fi, cv2.INTER_LINEAR)
+    return big[..., 0].copy(), big[..., 1].copy()
 
 
 def paint_mask(view: np.ndarray, valid: np.ndarray, c: MarkingsConfig) -> np.ndarray:
@@ -134,7 +281,7 @@ def find_markings(paint: np.ndarray, c: MarkingsConfig, templates: dict, view: n
     """Stop lines, crosswalks and arrows in a paint mask of the bird's-eye view; each a
     row of the scene's ``markings`` with its anchor as ``x``, ``y`` (ego frame, m). With
     the ``view`` and where it is ``valid``, a stop line must be brighter than the road
-    on both sides of it along the road."""
+    on both sides of it along the road by half the paint contrast."""
     res = c.resolution
     stripe_lo, stripe_hi = 0.3 / res, 0.8 / res  # a crosswalk's bar, and its gap, in cells
     r = runs(paint)
@@ -153,51 +300,63 @@ def find_markings(paint: np.ndarray, c: MarkingsConfig, templates: dict, view: n
             stripes.append((int(r[a, 0]), int(r[a, 1]), int(r[b + 1, 2])))
     out = []
     taken = np.zeros(paint.shape[0], bool)
-    walks: list[list[float]] = []  # rows i0, i1 and columns lo, hi of each crosswalk
+    # each found: rows i0..i1, columns lo..hi (exclusive) and a score; the score of a
+    # crosswalk is the share of its rows that show the bars, of a stop line how far it
+    # stands out of the road beside it (twice the paint contrast is sure)
+    walks: list[list[float]] = []
     for g in _groups(stripes, gap=int(0.5 / res)):
         i0, i1 = g[0][0], g[-1][0]
-        if (i1 - i0 + 1) * res >= c.crosswalk_depth:
-            _join(walks, [i0, i1, np.median([r[1] for r in g]), np.median([r[2] for r in g])])
-    for i0, i1, lo, hi in walks:
-        out.append(_row("crosswalk", (i0 + i1 + 1) / 2, (lo + hi) / 2, (i1 - i0 + 1) * res, (hi - lo) * res, c))
+        fill = len(g) / (i1 - i0 + 1)
+        if (i1 - i0 + 1) * res >= c.crosswalk_depth and fill >= c.crosswalk_fill:
+            _join(walks, [i0, i1, np.median([r[1] for r in g]), np.median([r[2] for r in g]), fill])
+    for i0, i1, lo, hi, score in walks:
+        out.append(_row("crosswalk", (i0 + i1) / 2, (lo + hi - 1) / 2, (i1 - i0 + 1) * res, (hi - lo) * res, c,
+                        score=score))
         taken[int(i0):int(i1) + 1] = True
-    lines: list[list[int]] = []  # rows i0, i1 and columns lo, hi of each stop line
+    lines: list[list[float]] = []
     for g in _groups([b for b in bars if not taken[b[0]]], gap=2):
         i0, i1 = g[0][0], g[-1][0]
         lo, hi = min(r[1] for r in g), max(r[2] for r in g)
-        if not c.bar_depth_min <= (i1 - i0 + 1) * res <= c.bar_depth_max or \
-                (view is not None and not _bar_stands_out(view, valid, i0, i1, lo, hi, c)):
+        if not c.bar_depth_min <= (i1 - i0 + 1) * res <= c.bar_depth_max:
             continue
-        _join(lines, [i0, i1, lo, hi])
-    for i0, i1, lo, hi in lines:
-        out.append(_row("stop_line", (i0 + i1 + 1) / 2, (lo + hi) / 2, (i1 - i0 + 1) * res, (hi - lo) * res, c))
-        taken[i0:i1 + 1] = True
+        lift = 2 * c.contrast if view is None else _bar_contrast(view, valid, i0, i1, lo, hi, c)
+        if lift >= c.contrast / 2:
+            _join(lines, [i0, i1, lo, hi, min(lift / (2 * c.contrast), 1.0)])
+    for i0, i1, lo, hi, score in lines:
+        out.append(_row("stop_line", (i0 + i1) / 2, (lo + hi - 1) / 2, (i1 - i0 + 1) * res, (hi - lo) * res, c,
+                        score=score))
+        taken[int(i0):int(i1) + 1] = True
     out += find_arrows(paint & ~taken[:, None], c, templates)
     return out
 
 
-def _join(found: list[list], item: list) -> None:
-    """Add ``[i0, i1, lo, hi]`` to ``found``, or widen the one whose rows it shares: the
-    same marking across the road, parted by a vehicle standing on it."""
-    same = next((f for f in found if item[0] <= f[1] and item[1] >= f[0]), None)
+def _join(found: list[list], item: list, gap: int = 6) -> None:
+    """Add ``[i0, i1, lo, hi, score]`` to ``found``, or widen the one whose rows it shares,
+    or nearly (``gap`` rows): the same marking across the road, parted by a vehicle
+    standing on it (the surer score)."""
+    same = next((f for f in found if item[0] <= f[1] + gap and item[1] >= f[0] - gap), None)
     if same is None:
         found.append(item)
     else:
-        same[:] = [min(same[0], item[0]), max(same[1], item[1]), min(same[2], item[2]), max(same[3], item[3])]
+        same[:] = [min(same[0], item[0]), max(same[1], item[1]), min(same[2], item[2]), max(same[3], item[3]),
+                   max(same[4], item[4])]
 
 
-def _bar_stands_out(view: np.ndarray, valid: np.ndarray, i0: int, i1: int, lo: int, hi: int,
-                    c: MarkingsConfig, side: float = 0.5) -> bool:
-    """Whether rows ``i0..i1`` over columns ``lo..hi`` are brighter by half the paint
-    contrast than the valid road ``side`` m before and after them: paint is, the bright
-    edge of a surface beside a dark one (a sidewalk along a car's body) is not."""
+def _bar_contrast(view: np.ndarray, valid: np.ndarray, i0: int, i1: int, lo: int, hi: int,
+                  c: MarkingsConfig, side: float = 0.5) -> float:
+    """How much brighter (grey levels) rows ``i0..i1`` over columns ``lo..hi`` are than
+    the valid road ``side`` m before and after them, the smaller of the two (0 where
+    either shows no road): paint stands out of both, the bright edge of a surface beside
+    a dark one (a sidewalk along a car's body) of one only."""
     k = max(int(round(side / c.resolution)), 1)
     bar = view[i0:i1 + 1, lo:hi][valid[i0:i1 + 1, lo:hi]]
+    lift = np.inf
     for a, b in ((max(i0 - k, 0), i0), (i1 + 1, min(i1 + 1 + k, view.shape[0]))):
         road = view[a:b, lo:hi][valid[a:b, lo:hi]]
-        if not len(road) or not len(bar) or bar.mean() - road.mean() < c.contrast / 2:
-            return False
-    return True
+        if not len(road) or not len(bar):
+            return 0.0
+        lift = min(lift, float(bar.mean() - road.mean()))
+    return lift
 
 
 def _stretches(ok: np.ndarray) -> np.ndarray:
@@ -228,35 +387,44 @@ def find_arrows(paint: np.ndarray, c: MarkingsConfig, templates: dict) -> list[d
             continue  # no head: a bar of constant width (a crosswalk's, seen far off)
         best, fit = None, 0.0
         for name, (mask, u0, v0) in templates.items():
-            score = _overlap(blob, mask)
+            score, top, left = _best_fit(blob, mask[::-1, ::-1] > 0.5, c.arrow_shift / res)
             if score > fit:
-                best, fit = (name, u0, v0, mask.shape), score
+                # the shape's anchor (u = 0, v = 0): its mask's rows rise with u from u0, the view's fall
+                best = name, y0 + top + mask.shape[0] - 0.5 + u0 / res, x0 + left + mask.shape[1] - 0.5 + v0 / res
+                fit = score
         if best is None or fit < c.arrow_fit:
             continue
-        name, u0, v0, (tu, tv) = best
-        # the template's anchor (u = 0, v = 0) placed where its extent meets the blob's
-        i_mid, j_mid = y0 + h / 2, x0 + w / 2
-        i_anchor = i_mid + (u0 + tu * res / 2) / res  # rows grow as u falls
-        j_anchor = j_mid + (v0 + tv * res / 2) / res  # columns grow as v falls
+        name, i_anchor, j_anchor = best
         out.append(_row("arrow", i_anchor, j_anchor, h * res, w * res, c, arrow=name, score=fit))
     return out
 
 
-def _overlap(blob: np.ndarray, mask: np.ndarray) -> float:
-    """IoU of a blob (view rows: u falling, columns: v falling) and a shape's mask (rows: u
-    rising, columns: v rising), their extents centred on each other."""
-    shape = mask[::-1, ::-1] > 0.5
-    H, W = max(blob.shape[0], shape.shape[0]), max(blob.shape[1], shape.shape[1])
+def _best_fit(blob: np.ndarray, shape: np.ndarray, shift: float) -> tuple[float, int, int]:
+    """The best IoU of a blob and a shape (both as the view lays them) slid up to
+    ``shift`` cells along the road and a fifth of that across from centred on each other
+    (a blob cut by an occluder, or smeared far off, is off centre), and where the shape's
+    top-left corner then lies in the blob's cells."""
+    sa, sb = int(round(shift)), int(round(shift / 5))
+    th, tw = shape.shape
+    pad_i, pad_j = th + sa, tw + sb
+    canvas = np.pad(blob.astype(np.float32), ((pad_i, pad_i), (pad_j, pad_j)))
+    inter = cv2.matchTemplate(canvas, shape.astype(np.float32), cv2.TM_CCORR)  # overlap at each top-left
+    ci, cj = pad_i + (blob.shape[0] - th) // 2, pad_j + (blob.shape[1] - tw) // 2  # centred on each other
+    win = inter[ci - sa:ci + sa + 1, cj - sb:cj + sb + 1]
+    iou = win / (np.count_nonzero(blob) + np.count_nonzero(shape) - win)
+    a, b = np.unravel_index(int(np.argmax(iou)), iou.shape)
+    return float(iou[a, b]), int(ci - sa + a - pad_i), int(cj - sb + b - pad_j)
 
-    def centred(a: np.ndarray) -> np.ndarray:
-        out = np.zeros((H, W), bool)
-        i, j = (H - a.shape[0]) // 2, (W - a.shape[1]) // 2
-        out[i:i + a.shape[0], j:j + a.shape[1]] = a
-        return out
 
-    a, b = centred(blob), centred(shape)
-    union = np.count_nonzero(a | b)
-    return np.count_nonzero(a & b) / union if union else 0.0
+def in_view(cam: Camera, shape: tuple[int, ...]):
+    """``(x, y) -> bool``: whether the camera images that point of the road."""
+    h, w = shape[:2]
+
+    def seen(x: float, y: float) -> bool:
+        uv, front = cam.project_ego(np.array([[x, y, 0.0]]))
+        return bool(front[0] and 0 <= uv[0, 0] < w and 0 <= uv[0, 1] < h)
+
+    return seen
 
 
 def on_road(lanes: list[dict], x: float, y: float, margin: float = 0.75, lane_width: float = 3.5) -> bool:
@@ -271,6 +439,13 @@ def on_road(lanes: list[dict], x: float, y: float, margin: float = 0.75, lane_wi
     lo -= margin + (lane_width if lo_style == "dashed" else 0.0)
     hi += margin + (lane_width if hi_style == "dashed" else 0.0)
     return lo <= y <= hi
+
+
+def off_lines(lanes: list[dict], x: float, y: float, clearance: float) -> bool:
+    """Whether ``(x, y)`` lies at least ``clearance`` m from every lane line found: an
+    arrow is painted in the middle of its lane; a blob on a line is the line's own paint
+    with a patch of bright road beside it."""
+    return all(abs(cf[0] + cf[1] * x + cf[2] * x * x - y) >= clearance for cf in (ln.get("coeffs") for ln in lanes) if cf)
 
 
 def road_heading(lanes: list[dict]):

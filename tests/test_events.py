@@ -126,3 +126,15 @@ def test_a_light_that_turns_green_ends_its_event_at_once():
                                                "track_id": 3}], "ego": {"speed": 5.0}}
     got = [kinds(latch.step(light(st), 0.1, C)) for st in ("red", "green", "red")]
     assert got == [["red_light_ahead"], [], ["red_light_ahead"]]
+
+
+def test_a_crosswalk_across_the_path_is_ahead():
+    def walk(x: float, y: float, width: float, tid: int) -> dict:
+        return {"kind": "crosswalk", "position": [x, y, 0.0], "width": width, "length": 3.0, "track_id": tid}
+
+    scene = {"markings": [walk(18.0, 1.0, 10.0, 1),  # across the ego's road
+                          walk(15.0, 12.0, 6.0, 2),  # across a side street, off the path
+                          walk(40.0, 0.0, 10.0, 3),  # too far yet
+                          {"kind": "stop_line", "position": [16.0, 0.0, 0.0], "width": 7.0, "track_id": 4}]}
+    got = causes(scene, None, C)
+    assert [(e["kind"], e["track_id"], e["distance"]) for e in got] == [("crosswalk_ahead", 1, 18.0)]

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from stages.markings import Markings, MarkingsConfig, find_markings, on_road, runs
+from twin.stages.markings import MarkingTracker, Markings, MarkingsConfig, find_markings, off_lines, on_road, runs
 from twin import marking_shapes as marks
 from twin.eval.markings import score
 from twin.stage import Context, FrameInput
@@ -68,6 +68,8 @@ def test_only_paint_on_the_road_the_lines_bound_counts():
     assert on_road(lanes[:1], 10.0, -4.0)  # one line says nothing of the road's width
     lanes[0]["style"] = "dashed"  # another lane lies beyond it
     assert on_road(lanes, 10.0, 5.0) and not on_road(lanes, 10.0, 6.5)
+    # an arrow lies in a lane's middle, not on its lines
+    assert off_lines(lanes, 10.0, 0.0, 0.6) and not off_lines(lanes, 10.0, -1.5, 0.6)
 
 
 def test_the_synthetic_world_paints_markings_only_when_asked():
@@ -84,20 +86,58 @@ def test_the_synthetic_world_paints_markings_only_when_asked():
     assert changed.any() and not changed[: int(plain.camera.horizon_v())].any()  # paint lies on the road
 
 
-def test_the_stage_finds_the_painted_arrows_of_a_synthetic_frame():
+def test_the_stage_finds_the_painted_arrows_of_a_synthetic_drive():
     sc = Scenario(0, "kitti", markings=True)
-    state = sc.state(20)  # three arrows 11 m ahead, one in each lane
-    truth = sc.truth(state)
-    image = Renderer(sc.camera, sc).render(state)
-    objects = [o.model_dump() | {"key": i} for i, o in enumerate(truth.objects)]
-    frame = FrameInput(20, 2.0, sc.calibration, load_image=lambda: image)
-    out = Markings().process(Context(frame, None, {"objects": objects}))["markings"]
+    stage = Markings()
+    for index in (19, 20):  # found in two frames: reported
+        state = sc.state(index)
+        truth = sc.truth(state)
+        image = Renderer(sc.camera, sc).render(state)
+        objects = [o.model_dump() | {"key": i} for i, o in enumerate(truth.objects)]
+        frame = FrameInput(index, state.t, sc.calibration, load_image=lambda image=image: image)
+        out = stage.process(Context(frame, None, {"objects": objects, "ego": truth.ego.model_dump()}))["markings"]
+        if index == 19:
+            assert out == []  # seen once: not yet
     near = [m for m in truth.markings if 5 < m.position[0] < 20 and m.kind == "arrow"]
-    assert len(near) == 3
+    assert len(near) == 3  # three arrows 11 m ahead, one in each lane
     for m in near:
         hit = [f for f in out if f["kind"] == "arrow" and np.hypot(f["position"][0] - m.position[0],
                                                                     f["position"][1] - m.position[1]) < 1.0]
-        assert hit and hit[0]["arrow"] == m.arrow
+        assert hit and hit[0]["arrow"] == m.arrow and hit[0]["track_id"] is not None
+
+
+def test_markings_are_followed_by_the_ego_motion():
+    c = MarkingsConfig()
+    tracker = MarkingTracker()
+    ego = {"speed": 10.0, "yaw_rate": 0.0}
+
+    def arrow(x):
+        return {"kind": "arrow", "arrow": "left", "x": x, "y": 3.5, "length": 4.0, "width": 2.3, "score": 0.8}
+
+    assert tracker.update([arrow(20.0)], 0.0, ego, c) == []
+    (one,) = tracker.update([arrow(19.0)], 0.1, ego, c)  # 1 m nearer after 0.1 s at 10 m/s
+    assert one["arrow"] == "left" and one["x"] == 19.0
+    (carried,) = tracker.update([], 0.2, ego, c)  # missed: carried where the ego motion puts it
+    assert carried["track_id"] == one["track_id"] and carried["x"] == pytest.approx(18.0)
+    assert carried["score"] < one["score"]
+    (again,) = tracker.update([arrow(17.0)], 0.3, ego, c)
+    assert again["track_id"] == one["track_id"]
+    assert tracker.update([], 0.35, ego, c, seen=lambda x, y: x > 20.0) == []  # gone out of view: not carried
+    tracker.update([arrow(16.5)], 0.4, ego, c)
+    assert tracker.update([], 0.45, None, c) == []  # without the ego's motion nothing is carried
+    assert tracker.update([arrow(30.0)], 0.5, None, c) == []  # a new one: once is not enough
+    (far,) = tracker.update([arrow(27.0)], 0.6, None, c)  # paired within the reach of any speed
+    assert far["x"] == 27.0
+
+
+def test_stills_report_what_they_find():
+    sc = Scenario(0, "kitti", markings=True)
+    state = sc.state(20)
+    image = Renderer(sc.camera, sc).render(state)
+    objects = [o.model_dump() | {"key": i} for i, o in enumerate(sc.truth(state).objects)]
+    frame = FrameInput(0, 0.0, sc.calibration, still=True, load_image=lambda: image)
+    out = Markings().process(Context(frame, None, {"objects": objects}))["markings"]
+    assert {m["arrow"] for m in out} >= {"straight", "left"} and all(m["track_id"] is None for m in out)
 
 
 def test_the_evaluation_pairs_by_kind_and_place_and_forgives_the_hidden():
@@ -139,3 +179,30 @@ def test_a_stop_line_parted_by_a_car_is_one_and_a_bright_edge_is_none():
     edge = np.zeros_like(paint)
     edge[190:200, 250:320] = True  # where the sidewalk stands out of the dark car's mean
     assert find_markings(edge, c, templates, view, np.ones_like(paint)) == []
+
+
+@pytest.mark.parametrize("dist", [(0.0, 0.0, 0.0, 0.0, 0.0), (-0.3, 0.1, 0.0, 0.0, 0.0)])
+def test_the_view_puts_paint_where_it_lies_through_any_lens(dist):
+    import cv2
+
+    from twin.stages.markings import bird_view
+    from twin.geometry import Camera, Intrinsics
+
+    k = Intrinsics(fx=700.0, fy=700.0, cx=640.0, cy=360.0, width=1280, height=720, dist=dist)
+    cam = Camera.mounted(k, 1.5, pitch=0.03)
+    image = np.full((720, 1280), 80, np.uint8)
+    spot = np.array([[12.0, -3.0, 0.0]])  # on the road, 12 m ahead, 3 m right: where the lens bends
+    uv, _ = cam.project_ego(spot)
+    cv2.circle(image, tuple(int(round(v)) for v in uv[0]), 6, 255, -1)
+    c = MarkingsConfig()
+    view, valid = bird_view(image, cam, np.zeros((0, 4)), c)
+    i, j = np.nonzero(valid & (view > 160))  # the spot, smeared along the road by the view
+    assert c.far - i.mean() * c.resolution == pytest.approx(12.0, abs=0.15)
+    assert c.half_width - j.mean() * c.resolution == pytest.approx(-3.0, abs=0.1)
+
+
+def test_a_view_that_ends_before_it_starts_is_refused():
+    from twin.errors import InputError
+
+    with pytest.raises(InputError, match="near 40 m, far 30 m"):
+        Markings(MarkingsConfig(near=40.0))

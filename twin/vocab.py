@@ -69,7 +69,7 @@ def height_sigma(cls: str) -> float:
 
 #: event kinds that ask the driver to act (the viewers show them as warnings); the others
 #: (speed_limit in force) only inform
-WARNING_EVENTS: frozenset[str] = frozenset({"stop_sign_ahead", "speed_bump_ahead", "red_light_ahead",
+WARNING_EVENTS: frozenset[str] = frozenset({"stop_sign_ahead", "speed_bump_ahead", "red_light_ahead", "crosswalk_ahead",
                                             "over_speed_limit", "pedestrian_in_path", "lead_vehicle_braking",
                                             "forward_collision_warning"})
 

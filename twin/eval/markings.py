@@ -1,8 +1,9 @@
 """``twin eval markings --synth-seed S``: road-surface markings against a synthetic truth.
 
-A ``twin synth --markings`` sequence (``--frames``, ``--preset``) runs through the detect
-lanes and markings stages (the detector's boxes hide what lies behind vehicles; paint beyond
-the outermost lane lines is not the road). A true marking
+A ``twin synth --markings`` sequence (``--frames``, ``--preset``) runs through the detect,
+ego, lanes and markings stages, as a run of a video does: the detector's boxes hide what
+lies behind vehicles, the lanes bound the road, and the ego motion estimated from the
+images carries the markings' tracks from frame to frame. A true marking
 counts where its anchor lies ``--near`` to ``--far`` m ahead and is not hidden: its anchor's
 pixel is inside no box of a labelled object standing nearer. A found marking pairs with
 the nearest unpaired true one of its kind within ``1 m + 5 %`` of the range along the road
@@ -118,13 +119,14 @@ def run(args: argparse.Namespace) -> dict:
         raise InputError("--frames must be at least 1")
     if not 0 <= args.near < args.far:
         raise InputError(f"--near {args.near} and --far {args.far}: need 0 <= near < far")
-    names = "detect,lanes,markings"
+    names = "detect,ego,lanes,markings"
     with tempfile.TemporaryDirectory() as tmp:
         data = synthesize(Path(tmp) / "synth", frames=args.frames, seed=args.synth_seed, preset=args.preset,
                           progress=not args.quiet, markings=True)
         truth = [json.loads(p.read_text()) for p in sorted((data / "truth").glob("*.json"))]
         stages = [s for s in build_stages(names, args.set) if s.name in names.split(",")]
         source = open_source(data)
+        source.choose_ego("images")  # as a run does: the ego stage estimates it
         camera = source.frame(0).calib.camera
         summary = Runner(source, Path(tmp) / "run", stages).run(progress=not args.quiet)
         frames = [json.loads(p.read_text()) for p in sorted((Path(tmp) / "run" / "frames").glob("*.json"))]
