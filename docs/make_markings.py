@@ -1,5 +1,5 @@
 """Draw ``docs/markings-synth.jpg``: a synthetic drive with painted markings through the
-detect, lanes and markings stages, two of its frames as ``twin render`` draws them (camera
+detect, ego, lanes and markings stages, two of its frames as ``twin render`` draws them (camera
 and bird's-eye view) above the markings stage's own bird's-eye view of the paint.
 
     python docs/make_markings.py [--seed 0] [--out docs/markings-synth.jpg]
@@ -32,9 +32,11 @@ def main() -> None:
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         data = synthesize(Path(tmp) / "synth", frames=max(FRAMES) + 1, seed=args.seed, preset="kitti", markings=True)
-        names = "detect,lanes,markings"
+        names = "detect,ego,lanes,markings"
         stages = [s for s in build_stages(names, []) if s.name in names.split(",")]
-        Runner(open_source(data), Path(tmp) / "run", stages, debug=True).run(progress=False)
+        source = open_source(data)
+        source.choose_ego("images")  # as a run does: the ego stage estimates it
+        Runner(source, Path(tmp) / "run", stages, debug=True).run(progress=False)
         run = RunFolder(Path(tmp) / "run")
         k = run[0].camera.intrinsics
         renderer = FrameRenderer(run, Layout.fit(k.width, k.height, WIDTH))
