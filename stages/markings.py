@@ -3,7 +3,7 @@
 The image is warped onto the road plane (the measured one where the ego stage publishes
 it), so paint has its metric size wherever it lies: a stop line is a bar across the road,
 0.3-0.6 m deep and metres wide; a crosswalk is bars 0.5 m wide along the road with gaps of
-the same; an arrow is a blob a few metres long and under two wide, whose shape is matched
+the same (continental) or two such lines across the road 2-3 m apart (US); an arrow is a blob a few metres long and under two wide, whose shape is matched
 against the arrows of :mod:`twin.marking_shapes`. Paint is what stands out brighter than the
 road around it; the image inside vehicles' and people's boxes is not road and is left out.
 
@@ -44,6 +44,10 @@ class MarkingsConfig(StageConfig):
     stripe_regularity: float = option(0.2, gt=0)  # ... the spread of their pitch, of its mean, at most
     crosswalk_depth: float = option(1.0, gt=0)  # m along the road a crosswalk's bars must reach ...
     crosswalk_fill: float = option(0.5, 0, 1)  # ... showing in at least this share of its rows
+    # m between the middles of a US crosswalk's two lines across the road (6-10 ft crosswalks;
+    # a stop line 4 ft before one is nearer its first line than this)
+    crosswalk_lines_min: float = option(1.8, gt=0)
+    crosswalk_lines_max: float = option(4.0, gt=0)
     arrow_fit: float = option(0.5, 0, 1)  # the least overlap (IoU) of a blob with an arrow's shape ...
     arrow_shift: float = option(0.5, 0)  # ... slid this far along the road (m) from centred on it
     arrow_clearance: float = option(0.6, 0)  # m: an arrow's shaft lies this far from every lane line (in a lane's middle)
@@ -67,10 +71,11 @@ class MarkingTrack:
     votes: dict = field(default_factory=dict)  # arrow direction -> summed fit
     hits: int = 1
     misses: int = 0
+    style: str = "none"  # a crosswalk's
 
     def row(self, carried_fade: float = 0.8) -> dict:
         arrow = max(self.votes, key=self.votes.get) if self.votes else "none"
-        return {"track_id": self.id, "kind": self.kind, "arrow": arrow, "x": self.x, "y": self.y,
+        return {"track_id": self.id, "kind": self.kind, "arrow": arrow, "style": self.style, "x": self.x, "y": self.y,
                 "length": self.length, "width": self.width, "score": round(self.score * carried_fade**self.misses, 3)}
 
 
@@ -101,7 +106,7 @@ class MarkingTracker:
         pairs = []
         for i, tr in enumerate(self.tracks):
             for j, f in enumerate(found):
-                if f["kind"] != tr.kind:
+                if f["kind"] != tr.kind or f["style"] != tr.style:
                     continue
                 dx, dy = f["x"] - tr.x, abs(f["y"] - tr.y)
                 along = abs(dx) <= 1.0 + 0.05 * tr.x if known else -c.max_speed * dt - 1.0 <= dx <= 1.0
@@ -129,9 +134,32 @@ class MarkingTracker:
             if j not in used_f:
                 votes = {f["arrow"]: f["score"]} if f["arrow"] != "none" else {}
                 self.tracks.append(MarkingTrack(self.next_id, f["kind"], f["x"], f["y"], f["length"], f["width"],
-                                                f["score"], votes))
+                                                f["score"], votes, style=f["style"]))
                 self.next_id += 1
+        self._tidy()
         return [tr.row() for tr in self.tracks if tr.hits >= c.confirm]
+
+    def _tidy(self, gap: float = 0.5) -> None:
+        """One track per marking across the road: parts of a stop line or crosswalk that
+        were found apart (a vehicle on it) and now line up are one, the older id kept; and
+        a bar lying on a line of a US crosswalk found as a pair is that line, no stop line."""
+        def across(a: MarkingTrack, b: MarkingTrack) -> bool:  # side by side, or a car's width apart
+            return abs(a.y - b.y) <= (a.width + b.width) / 2 + 2.5
+
+        keep: list[MarkingTrack] = []
+        for tr in sorted(self.tracks, key=lambda t: t.id):
+            same = next((k for k in keep if tr.kind != "arrow" and k.kind == tr.kind and k.style == tr.style
+                         and abs(k.x - tr.x) <= gap and across(k, tr)), None)
+            if same is None:
+                keep.append(tr)
+                continue
+            lo, hi = min(same.y - same.width / 2, tr.y - tr.width / 2), max(same.y + same.width / 2, tr.y + tr.width / 2)
+            same.y, same.width = (lo + hi) / 2, hi - lo
+            same.hits, same.misses, same.score = max(same.hits, tr.hits), min(same.misses, tr.misses), max(same.score, tr.score)
+        walks = [t for t in keep if t.kind == "crosswalk" and t.style == "lines"]
+        self.tracks = [t for t in keep if not (t.kind == "stop_line" and any(
+            min(abs(t.x - w.x - d) for d in (-marks.LINE_PITCH / 2, marks.LINE_PITCH / 2)) <= gap and across(t, w)
+            for w in walks))]
 
 
 class Markings(Stage):
@@ -149,8 +177,10 @@ class Markings(Stage):
         c = self.config
         if c.near >= c.far:
             raise InputError(f"markings: the view must start nearer than it ends (near {c.near:g} m, far {c.far:g} m)")
-        if c.bar_depth_min > c.bar_depth_max:
-            raise InputError(f"markings: bar_depth_min {c.bar_depth_min:g} is above bar_depth_max {c.bar_depth_max:g}")
+        for name in ("bar_depth", "crosswalk_lines"):
+            lo, hi = getattr(c, f"{name}_min"), getattr(c, f"{name}_max")
+            if lo > hi:
+                raise InputError(f"markings: {name}_min {lo:g} is above {name}_max {hi:g}")
         self.templates = {a: marks.raster(marks.arrow_shape(a), c.resolution) for a in marks.ARROWS}
         self._maps: tuple[bytes, tuple] | None = None  # a distorted camera's view tables, while it holds still
         self.tracker = MarkingTracker()
@@ -311,7 +341,7 @@ def find_markings(paint: np.ndarray, c: MarkingsConfig, templates: dict, view: n
             _join(walks, [i0, i1, np.median([r[1] for r in g]), np.median([r[2] for r in g]), fill])
     for i0, i1, lo, hi, score in walks:
         out.append(_row("crosswalk", (i0 + i1) / 2, (lo + hi - 1) / 2, (i1 - i0 + 1) * res, (hi - lo) * res, c,
-                        score=score))
+                        style="bars", score=score))
         taken[int(i0):int(i1) + 1] = True
     lines: list[list[float]] = []
     for g in _groups([b for b in bars if not taken[b[0]]], gap=2):
@@ -322,11 +352,44 @@ def find_markings(paint: np.ndarray, c: MarkingsConfig, templates: dict, view: n
         lift = 2 * c.contrast if view is None else _bar_contrast(view, valid, i0, i1, lo, hi, c)
         if lift >= c.contrast / 2:
             _join(lines, [i0, i1, lo, hi, min(lift / (2 * c.contrast), 1.0)])
-    for i0, i1, lo, hi, score in lines:
+    for a, b in _line_pairs(lines, c):  # two lines across the road: a US crosswalk between them
+        near, far = lines[a], lines[b]
+        i0, i1, lo, hi = far[0], near[1], max(near[2], far[2]), min(near[3], far[3])
+        out.append(_row("crosswalk", (i0 + i1) / 2, (lo + hi - 1) / 2, (i1 - i0 + 1) * res, (hi - lo) * res, c,
+                        style="lines", score=min(near[4], far[4])))
+        taken[int(i0):int(i1) + 1] = True
+    paired = {k for pair in _line_pairs(lines, c) for k in pair}
+    for k, (i0, i1, lo, hi, score) in enumerate(lines):
+        if k in paired:
+            continue
         out.append(_row("stop_line", (i0 + i1) / 2, (lo + hi - 1) / 2, (i1 - i0 + 1) * res, (hi - lo) * res, c,
                         score=score))
         taken[int(i0):int(i1) + 1] = True
     out += find_arrows(paint & ~taken[:, None], c, templates)
+    return out
+
+
+def _line_pairs(lines: list[list], c: MarkingsConfig) -> list[tuple[int, int]]:
+    """Pairs (nearer, farther) of bars across the road ``crosswalk_lines_min`` to ``_max``
+    m apart (middle to middle) that overlap across it by half the shorter one: a US crosswalk's two lines.
+    The closest pairs first, each bar in one pair at most (a stop line 1.2 m before a
+    crosswalk is nearer its first line than the crosswalk is wide)."""
+    res = c.resolution
+    mid = [(ln[0] + ln[1]) / 2 for ln in lines]
+    cand = []
+    for a, near in enumerate(lines):
+        for b, far in enumerate(lines):
+            gap = (mid[a] - mid[b]) * res  # rows fall as the road goes on
+            overlap = min(near[3], far[3]) - max(near[2], far[2])
+            if c.crosswalk_lines_min <= gap <= c.crosswalk_lines_max and \
+                    overlap >= 0.5 * min(near[3] - near[2], far[3] - far[2]):
+                cand.append((gap, a, b))
+    used: set[int] = set()
+    out = []
+    for _, a, b in sorted(cand):
+        if a not in used and b not in used:
+            used |= {a, b}
+            out.append((a, b))
     return out
 
 
@@ -366,9 +429,9 @@ def _stretches(ok: np.ndarray) -> np.ndarray:
 
 
 def _row(kind: str, i: float, j: float, length: float, width: float, c: MarkingsConfig, arrow: str = "none",
-         score: float = 1.0) -> dict:
-    return {"kind": kind, "arrow": arrow, "x": float(c.far - i * c.resolution), "y": float(c.half_width - j * c.resolution),
-            "length": round(max(length, c.resolution), 3), "width": round(max(width, c.resolution), 3),
+         score: float = 1.0, style: str = "none") -> dict:
+    return {"kind": kind, "arrow": arrow, "style": style, "x": float(c.far - i * c.resolution),
+            "y": float(c.half_width - j * c.resolution), "length": round(max(length, c.resolution), 3), "width": round(max(width, c.resolution), 3),
             "score": round(float(score), 3)}
 
 

@@ -112,7 +112,8 @@ def test_markings_are_followed_by_the_ego_motion():
     ego = {"speed": 10.0, "yaw_rate": 0.0}
 
     def arrow(x):
-        return {"kind": "arrow", "arrow": "left", "x": x, "y": 3.5, "length": 4.0, "width": 2.3, "score": 0.8}
+        return {"kind": "arrow", "arrow": "left", "style": "none", "x": x, "y": 3.5, "length": 4.0, "width": 2.3,
+                "score": 0.8}
 
     assert tracker.update([arrow(20.0)], 0.0, ego, c) == []
     (one,) = tracker.update([arrow(19.0)], 0.1, ego, c)  # 1 m nearer after 0.1 s at 10 m/s
@@ -206,3 +207,49 @@ def test_a_view_that_ends_before_it_starts_is_refused():
 
     with pytest.raises(InputError, match="near 40 m, far 30 m"):
         Markings(MarkingsConfig(near=40.0))
+
+
+def test_a_us_crosswalk_is_two_lines_across_the_road_and_the_stop_line_before_it_stays_one():
+    c = MarkingsConfig()
+    templates = {a: marks.raster(marks.arrow_shape(a), c.resolution) for a in marks.ARROWS}
+    assert [len(marks.crosswalk_shape(8.0, s)) for s in marks.CROSSWALK_STYLES] == [8, 2]
+    paint = paint_view(c, [("stop_line", "none", 7.0, 14.0, 1.75)])
+    for p in marks.shape("crosswalk", width=10.0, style="lines"):  # its middle 3 m beyond the stop line
+        ij = np.column_stack(((c.half_width - (1.0 + p[:, 1])) / c.resolution, (c.far - (17.0 + p[:, 0])) / c.resolution))
+        import cv2
+
+        mask = np.zeros(paint.shape, np.uint8)
+        cv2.fillPoly(mask, [np.round(ij).astype(np.int32)], 1)
+        paint |= mask > 0
+    found = sorted(find_markings(paint, c, templates), key=lambda m: m["x"])
+    assert [(m["kind"], m["style"]) for m in found] == [("stop_line", "none"), ("crosswalk", "lines")]
+    assert found[0]["x"] == pytest.approx(14.0, abs=0.1) and found[1]["x"] == pytest.approx(17.0, abs=0.1)
+    assert found[1]["length"] == pytest.approx(marks.LINE_PITCH + marks.LINE_DEPTH, abs=0.1)
+
+
+def test_mph_worlds_paint_us_crosswalks():
+    for seed in range(8):
+        sc = Scenario(seed, "small", markings=True)
+        walks = [m for m in sc.paint(0) if m.kind == "crosswalk"]
+        assert [m.style for m in walks] == ["lines" if sc.unit == "mph" else "bars"]
+
+
+def test_parts_of_one_line_become_one_track_and_a_us_crosswalks_line_is_no_stop_line():
+    c = MarkingsConfig()
+    tracker = MarkingTracker()
+    ego = {"speed": 0.0, "yaw_rate": 0.0}
+
+    def bar(kind, x, y, width, style="none"):
+        return {"kind": kind, "arrow": "none", "style": style, "x": x, "y": y, "length": 0.5, "width": width,
+                "score": 0.9}
+
+    parts = [bar("stop_line", 15.0, 3.0, 3.0), bar("stop_line", 15.1, -1.0, 2.0)]  # parted by a car
+    tracker.update([parts[0]], 0.0, ego, c)
+    tracker.update([parts[1]], 0.1, ego, c)  # too far across to pair: a second track, then joined
+    (line,) = tracker.update(parts, 0.2, ego, c)
+    assert line["width"] == pytest.approx(6.5) and line["y"] == pytest.approx(1.25)  # from -2 to 4.5 m
+    walk = bar("crosswalk", 20.0, 1.0, 8.0, "lines")
+    near_line = bar("stop_line", 20.0 - marks.LINE_PITCH / 2, 1.0, 8.0)
+    for t in (0.3, 0.4):
+        out = tracker.update([walk, near_line], t, ego, c)
+    assert sorted((m["kind"], round(m["x"])) for m in out) == [("crosswalk", 20), ("stop_line", 15)]

@@ -19,6 +19,9 @@ import numpy as np
 STOP_LINE_DEPTH = 0.5  # m along the road (German stop lines are 0.5 m, US ones 0.3-0.6 m)
 STRIPE_WIDTH = 0.5  # m across the road: a crosswalk's bars and the gaps between them
 STRIPE_LENGTH = 3.0  # m along the road
+LINE_DEPTH = 0.3  # m along the road: each of a US crosswalk's two lines across it ...
+LINE_PITCH = 2.7  # ... and between their middles (crosswalks are 6-10 ft wide)
+CROSSWALK_STYLES = ("bars", "lines")  # bars along the road (continental, Europe) or two lines across it (US)
 ARROW_LENGTH = 5.0  # m, tail to tip
 SHAFT_HALF = 0.1  # m, half the width of an arrow's shaft
 ARROWS = ("straight", "left", "right", "straight_left", "straight_right")
@@ -47,8 +50,12 @@ def arrow_shape(arrow: str) -> list[np.ndarray]:
     raise ValueError(f"unknown arrow {arrow!r}")
 
 
-def crosswalk_shape(width: float) -> list[np.ndarray]:
-    """The bars of a crosswalk ``width`` m across the road, centred on it."""
+def crosswalk_shape(width: float, style: str = "bars") -> list[np.ndarray]:
+    """A crosswalk ``width`` m across the road, centred on it: bars 0.5 m wide along the
+    road with gaps of the same (``"bars"``), or two lines across it (``"lines"``)."""
+    if style == "lines":
+        h, w = LINE_DEPTH / 2, width / 2
+        return [np.array([(u - h, -w), (u + h, -w), (u + h, w), (u - h, w)]) for u in (-LINE_PITCH / 2, LINE_PITCH / 2)]
     n = max(int((width + STRIPE_WIDTH) // (2 * STRIPE_WIDTH)), 1)
     v0 = -(2 * n - 1) * STRIPE_WIDTH / 2
     h = STRIPE_LENGTH / 2
@@ -61,22 +68,22 @@ def stop_line_shape(width: float) -> list[np.ndarray]:
     return [np.array([(-h, -w), (h, -w), (h, w), (-h, w)])]
 
 
-def shape(kind: str, arrow: str = "none", width: float = 3.5) -> list[np.ndarray]:
+def shape(kind: str, arrow: str = "none", width: float = 3.5, style: str = "bars") -> list[np.ndarray]:
     """The polygons of a marking of ``kind`` (``width`` m across the road, for stop lines
-    and crosswalks)."""
+    and crosswalks; a crosswalk's ``style`` of :data:`CROSSWALK_STYLES`, bars otherwise)."""
     if kind == "arrow":
         return arrow_shape(arrow)
     if kind == "crosswalk":
-        return crosswalk_shape(width)
+        return crosswalk_shape(width, "lines" if style == "lines" else "bars")
     if kind == "stop_line":
         return stop_line_shape(width)
     raise ValueError(f"unknown marking kind {kind!r}")
 
 
-def footprint(kind: str, arrow: str = "none", width: float = 3.5) -> tuple[float, float]:
+def footprint(kind: str, arrow: str = "none", width: float = 3.5, style: str = "bars") -> tuple[float, float]:
     """``length`` (along the road) and ``width`` (across, symmetric about the anchor) of a
     marking's footprint, m."""
-    u0, u1, v0, v1 = extent(shape(kind, arrow, width))
+    u0, u1, v0, v1 = extent(shape(kind, arrow, width, style))
     return u1 - u0, 2 * max(-v0, v1)
 
 

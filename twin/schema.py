@@ -44,6 +44,7 @@ LaneStyle = Literal["solid", "dashed", "double", "unknown"]
 LaneSide = Literal["ego_left", "ego_right", "other", "unknown"]
 MarkingKind = Literal["stop_line", "crosswalk", "arrow"]
 ArrowKind = Literal["straight", "left", "right", "straight_left", "straight_right", "none", "unknown"]
+CrosswalkStyle = Literal["bars", "lines", "none", "unknown"]
 SignKind = Literal["stop", "speed_limit", "end_of_limit", "yield", "no_entry", "speed_bump", "warning", "other",
                    "unknown"]
 
@@ -153,6 +154,8 @@ class Marking(Model):
     track_id: int | None = None
     kind: MarkingKind
     arrow: ArrowKind = Field("none", description="where an arrow points (as the driver reads it); none for other kinds")
+    style: CrosswalkStyle = Field("none", description="a crosswalk's paint: bars along the road (continental) or two "
+                                                      "lines across it (US); none for other kinds")
     position: Vec3 = Field(description="footprint centre on the road in the ego frame, m")
     length: float = Field(gt=0, description="extent along the road, m")
     width: float = Field(gt=0, description="extent across the road, m")

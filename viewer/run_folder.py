@@ -979,7 +979,7 @@ def marking_polygons(m: Marking) -> list[np.ndarray]:
         h, w = m.length / 2, m.width / 2
         polys = [np.array([(-h, -w), (h, -w), (h, w), (-h, w)])]
     else:
-        polys = marking_shapes.shape(m.kind, m.arrow, m.width)
+        polys = marking_shapes.shape(m.kind, m.arrow, m.width, m.style)
     return marking_shapes.to_ego(polys, m.position, m.heading)
 
 

@@ -60,7 +60,8 @@ class Paint:
     RES = 0.02  # m per texel
 
     def __init__(self, spec: "W.MarkingSpec"):
-        mask, self.u0, self.v0 = marks.raster(marks.shape(spec.kind, spec.arrow, spec.width), self.RES, pad=self.RES)
+        mask, self.u0, self.v0 = marks.raster(marks.shape(spec.kind, spec.arrow, spec.width, spec.style), self.RES,
+                                                   pad=self.RES)
         self.sat = np.pad(mask, ((1, 0), (1, 0))).cumsum(0).cumsum(1)
         self.u1 = self.u0 + mask.shape[0] * self.RES
         self.v1 = self.v0 + mask.shape[1] * self.RES

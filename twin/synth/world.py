@@ -271,6 +271,7 @@ class MarkingSpec:
     kind: str  # twin.schema.MarkingKind
     arrow: str = "none"
     width: float = LANE_WIDTH  # across the road, m (stop lines and crosswalks)
+    style: str = "none"  # a crosswalk's: twin.marking_shapes.CROSSWALK_STYLES
 
 
 @dataclass(frozen=True)
@@ -336,8 +337,9 @@ class Scenario:
     cones at the ego lane's right edge (40-44; drawn from a random stream of their own, so
     the rest of the world is the same with or without them). With ``markings``, paint on the
     road (50-59, a stream of their own too): a stop line at the stop sign, a stop line and a
-    crosswalk before the traffic light, and an arrow in each lane of the ego's direction 12
-    and 30 m before that stop line.
+    crosswalk before the traffic light (two lines across the road in mph worlds, as in the
+    US; bars along it otherwise), and an arrow in each lane of the ego's direction 12 and 30
+    m before that stop line.
     """
 
     def __init__(self, seed: int = 0, preset: str = "small", cones: bool = False, markings: bool = False):
@@ -451,7 +453,8 @@ class Scenario:
             items = [MarkingSpec(tid, base + STOP_SIGN_AT + 1.0, mid, "stop_line", width=across),
                      MarkingSpec(tid + 1, stop, mid, "stop_line", width=across),
                      MarkingSpec(tid + 2, stop + 0.5 + marks.STRIPE_LENGTH / 2 + 1.0,
-                                 (left + KERB_RIGHT) / 2, "crosswalk", width=left - KERB_RIGHT)]
+                                 (left + KERB_RIGHT) / 2, "crosswalk", width=left - KERB_RIGHT,
+                                 style="lines" if self.unit == "mph" else "bars")]
             lanes = self.road.lanes_left + 1
             for j, back in enumerate((12.0, 30.0)):
                 for lane in range(lanes):
@@ -665,13 +668,14 @@ class Scenario:
             ds = m.s - state.ego_s
             if not 0.0 < ds < TRUTH_RANGE:
                 continue
-            length, width = marks.footprint(m.kind, m.arrow, m.width)
+            length, width = marks.footprint(m.kind, m.arrow, m.width, m.style)
             x, y, psi = (float(v) for v in self.road.to_ego(ds, m.d))
             ends = np.column_stack(self.road.to_ego(np.array([ds, ds + length / 2]), m.d)[:2] + (np.zeros(2),))
             uv, front = cam.project_ego(ends)  # the anchor, or the far end where the near part is out of view
             if not np.any(front & (0 <= uv[:, 0]) & (uv[:, 0] < k.width) & (0 <= uv[:, 1]) & (uv[:, 1] < k.height)):
                 continue
-            out.append(schema.Marking(track_id=m.track_id, kind=m.kind, arrow=m.arrow, position=[_r(x, 4), _r(y, 4), 0.0],
+            out.append(schema.Marking(track_id=m.track_id, kind=m.kind, arrow=m.arrow, style=m.style,
+                                      position=[_r(x, 4), _r(y, 4), 0.0],
                                       length=_r(length, 4), width=_r(width, 4), heading=_r(psi, 6)))
         return out
 
