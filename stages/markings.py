@@ -37,7 +37,8 @@ class MarkingsConfig(StageConfig):
     resolution: float = option(0.05, gt=0)  # m per cell
     contrast: float = option(25.0, gt=0)  # grey levels paint lies above the road around it
     background: float = option(1.5, gt=0)  # m, side of the window the road's brightness is taken over
-    bar_min: float = option(2.0, gt=0)  # m, the shortest run across the road that is a stop line
+    bar_min: float = option(2.0, gt=0)  # m, the shortest run across the road that is a stop line ...
+    bar_part: float = option(0.5, gt=0)  # ... or its parts this long, with hidden road between them
     bar_depth_min: float = option(0.15, gt=0)  # m, how deep a stop line may look ...
     bar_depth_max: float = option(1.2, gt=0)  # ... (the far ones smear along the road)
     stripes_min: int = option(3, 2)  # bars in a row that make a crosswalk ...
@@ -317,6 +318,8 @@ def find_markings(paint: np.ndarray, c: MarkingsConfig, templates: dict, view: n
     r = runs(paint)
     width = r[:, 2] - r[:, 1]
     bars = [tuple(int(v) for v in x) for x in r[width >= c.bar_min / res]]
+    if valid is not None:  # a bar parted by what stands on it: its parts across hidden road add up
+        bars += _parted_bars(r[(width >= c.bar_part / res) & (width < c.bar_min / res)], valid, c)
     # a crosswalk's row: bars of a bar's width in a row, with gaps of a bar's width between them
     bar = (width >= stripe_lo) & (width <= stripe_hi)
     gap = np.r_[r[1:, 1] - r[:-1, 2], -1]
@@ -366,6 +369,28 @@ def find_markings(paint: np.ndarray, c: MarkingsConfig, templates: dict, view: n
                         score=score))
         taken[int(i0):int(i1) + 1] = True
     out += find_arrows(paint & ~taken[:, None], c, templates)
+    return out
+
+
+def _parted_bars(parts: np.ndarray, valid: np.ndarray, c: MarkingsConfig) -> list[tuple[int, int, int]]:
+    """Rows ``(i, lo, hi)`` where runs ``(K, 3)`` at least ``bar_part`` long, next to
+    each other in a row with only hidden road (mostly not ``valid``: a car's box) between
+    them, paint ``bar_min`` together: a stop line parted by the cars waiting at it."""
+    out = []
+    for i in np.unique(parts[:, 0]):
+        row = parts[parts[:, 0] == i]
+        if len(row) < 2:
+            continue
+        lo, hi, painted = row[0, 1], row[0, 2], row[0, 2] - row[0, 1]
+        for a, b in row[1:, 1:]:
+            if np.mean(~valid[i, hi:a]) >= 0.7:
+                hi, painted = b, painted + b - a
+            else:
+                if painted >= c.bar_min / c.resolution:
+                    out.append((int(i), int(lo), int(hi)))
+                lo, hi, painted = a, b, b - a
+        if painted >= c.bar_min / c.resolution:
+            out.append((int(i), int(lo), int(hi)))
     return out
 
 

@@ -253,3 +253,19 @@ def test_parts_of_one_line_become_one_track_and_a_us_crosswalks_line_is_no_stop_
     for t in (0.3, 0.4):
         out = tracker.update([walk, near_line], t, ego, c)
     assert sorted((m["kind"], round(m["x"])) for m in out) == [("crosswalk", 20), ("stop_line", 15)]
+
+
+def test_a_stop_line_seen_only_between_waiting_cars_is_found_and_short_bars_on_open_road_are_not():
+    c = MarkingsConfig()
+    templates = {a: marks.raster(marks.arrow_shape(a), c.resolution) for a in marks.ARROWS}
+    paint = paint_view(c, [("stop_line", "none", 9.0, 20.0, 0.0)])
+    valid = np.ones_like(paint)
+    for j0 in (130, 186, 242):  # three cars on the line, 1.8 m wide each: 0.8 m of paint shows between them
+        paint[:, j0:j0 + 36] = False
+        valid[:, j0:j0 + 36] = False
+    view = np.where(paint, 200.0, 90.0).astype(np.float32)
+    (line,) = find_markings(paint, c, templates, view, valid)
+    assert line["kind"] == "stop_line" and line["x"] == pytest.approx(20.0, abs=0.1)
+    # the same short bars with open road between them: no line
+    open_road = np.ones_like(paint)
+    assert find_markings(paint, c, templates, np.where(paint, 200.0, 90.0).astype(np.float32), open_road) == []
