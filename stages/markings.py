@@ -26,6 +26,7 @@ import numpy as np
 from twin import marking_shapes as marks
 from twin.errors import InputError
 from twin.geometry import Camera
+from twin.objects import greedy_pairs
 from twin.stage import Context, Stage, StageConfig, option
 
 
@@ -104,7 +105,7 @@ class MarkingTracker:
             for tr in self.tracks:
                 x, y = tr.x - speed * dt, tr.y
                 tr.x, tr.y = cs * x + sn * y, -sn * x + cs * y
-        pairs = []
+        closeness = np.full((len(self.tracks), len(found)), -np.inf)  # minus the distance where the gates pass
         for i, tr in enumerate(self.tracks):
             for j, f in enumerate(found):
                 if f["kind"] != tr.kind or f["style"] != tr.style:
@@ -112,11 +113,9 @@ class MarkingTracker:
                 dx, dy = f["x"] - tr.x, abs(f["y"] - tr.y)
                 along = abs(dx) <= 1.0 + 0.05 * tr.x if known else -c.max_speed * dt - 1.0 <= dx <= 1.0
                 if along and dy <= (0.7 if tr.kind == "arrow" else max(tr.width / 2, 0.7)):
-                    pairs.append((dy + (abs(dx) if known else 0.1 * abs(dx)), i, j))
+                    closeness[i, j] = -(dy + (abs(dx) if known else 0.1 * abs(dx)))
         used_t, used_f = set(), set()
-        for _, i, j in sorted(pairs):
-            if i in used_t or j in used_f:
-                continue
+        for i, j in greedy_pairs(closeness, -np.inf):
             used_t.add(i)
             used_f.add(j)
             tr, f = self.tracks[i], found[j]
@@ -355,13 +354,14 @@ def find_markings(paint: np.ndarray, c: MarkingsConfig, templates: dict, view: n
         lift = 2 * c.contrast if view is None else _bar_contrast(view, valid, i0, i1, lo, hi, c)
         if lift >= c.contrast / 2:
             _join(lines, [i0, i1, lo, hi, min(lift / (2 * c.contrast), 1.0)])
-    for a, b in _line_pairs(lines, c):  # two lines across the road: a US crosswalk between them
+    pairs = _line_pairs(lines, c)
+    for a, b in pairs:  # two lines across the road: a US crosswalk between them
         near, far = lines[a], lines[b]
         i0, i1, lo, hi = far[0], near[1], max(near[2], far[2]), min(near[3], far[3])
         out.append(_row("crosswalk", (i0 + i1) / 2, (lo + hi - 1) / 2, (i1 - i0 + 1) * res, (hi - lo) * res, c,
                         style="lines", score=min(near[4], far[4])))
         taken[int(i0):int(i1) + 1] = True
-    paired = {k for pair in _line_pairs(lines, c) for k in pair}
+    paired = {k for pair in pairs for k in pair}
     for k, (i0, i1, lo, hi, score) in enumerate(lines):
         if k in paired:
             continue

@@ -52,11 +52,12 @@ def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def greedy_pairs(iou: np.ndarray, min_iou: float) -> list[tuple[int, int]]:
     """One-to-one pairs ``(i, j)`` of the rows and columns of a pairwise IoU matrix
     ``(N, M)``, best overlap first, each at least ``min_iou`` (the evaluations' matching of
-    found boxes to labelled ones)."""
+    found boxes to labelled ones). Any score that ranks pairs will do (minus a distance);
+    a pair scored -inf never pairs."""
     iou = np.asarray(iou, np.float64)
     used_i, used_j, out = set(), set(), []
     for i, j in zip(*np.unravel_index(np.argsort(-iou, axis=None, kind="stable"), iou.shape)):
-        if iou[i, j] < min_iou:
+        if iou[i, j] < min_iou or iou[i, j] == -np.inf:
             break
         if i not in used_i and j not in used_j:
             used_i.add(i), used_j.add(j)

@@ -23,6 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
+from twin.objects import greedy_pairs
+
 HELP = "road markings (stop lines, crosswalks, lane arrows) on a synthetic sequence (--synth-seed S)"
 KINDS = ("stop_line", "crosswalk", "arrow")
 
@@ -51,21 +53,15 @@ def hidden(camera, marking: dict, objects: list[dict]) -> bool:
 
 def pair_frame(truth: list[dict], found: list[dict]) -> list[tuple[int, int]]:
     """Greedy nearest pairs (truth index, found index) of one kind, by the gates above."""
-    cost = []
+    closeness = np.full((len(truth), len(found)), -np.inf)
     for i, t in enumerate(truth):
         for j, f in enumerate(found):
             dx = abs(f["position"][0] - t["position"][0])
             dy = abs(f["position"][1] - t["position"][1])
             across = 1.0 if t["kind"] == "arrow" else max(t["width"] / 2, 1.0)
             if dx <= 1.0 + 0.05 * t["position"][0] and dy <= across:
-                cost.append((dx + dy, i, j))
-    used_t, used_f, out = set(), set(), []
-    for _, i, j in sorted(cost):
-        if i not in used_t and j not in used_f:
-            used_t.add(i)
-            used_f.add(j)
-            out.append((i, j))
-    return out
+                closeness[i, j] = -(dx + dy)
+    return greedy_pairs(closeness, -np.inf)
 
 
 def score(truths: list[dict], runs: list[dict], camera, near: float, far: float) -> dict:
